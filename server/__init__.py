@@ -1,0 +1,1 @@
+"""telestitch's live service (asyncio): cameras, stitching worker, WebRTC, control, REST."""

@@ -1,0 +1,35 @@
+"""The ``telestitch`` command line: align, stitch, bench, serve."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from stitching import commands as stitching_commands
+from stitching.bench import align as bench_align
+from stitching.bench import stitch as bench_stitch
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="telestitch",
+        description="Stitch a forward wide-angle and a downward fisheye camera into one video.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    stitching_commands.add_align_command(sub)
+    stitching_commands.add_stitch_command(sub)
+    bench = sub.add_parser("bench", help="measure quality and speed").add_subparsers(
+        dest="bench", required=True
+    )
+    bench_align.add_command(bench)
+    bench_stitch.add_command(bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""The alignment pipeline (DESIGN.md steps 1-7): FF + DF images -> :class:`AlignmentModel`."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from .densify import FlowDensifier
+from .dlt import fit_homography
+from .errors import AlignmentError
+from .features import Matches, SiftMatcher
+from .images import check_image, valid_mask
+from .inliers import InlierSelection, MultiHomographyInliers
+from .integration import IntegratedWarp, fit_similarity
+from .mesh import MeshWarp
+from .model import AlignmentModel
+
+MIN_MATCHES = 12
+MIN_INLIERS = 12
+#: Largest RMS residual (px) of the correspondences under the final warp that we still trust.
+MAX_RESIDUAL = 4.0
+#: The canvas may not exceed this many times the two input images' area together.
+MAX_CANVAS_FACTOR = 3.0
+
+
+@dataclass
+class Aligner:
+    """The stages of the alignment, each swappable: features and matching, inlier selection,
+    the warp (global DLT + Moving DLT + integration), densification. ``refinements`` is the
+    number of densify-and-refit rounds after the first warp."""
+
+    matcher: SiftMatcher = field(default_factory=SiftMatcher)
+    inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
+    warp: IntegratedWarp = field(default_factory=IntegratedWarp)
+    densifier: FlowDensifier | None = field(default_factory=FlowDensifier)
+    refinements: int = 2
+    dense_sigma: float = 8.0
+
+    def match(self, ff, df, ff_valid, df_valid) -> tuple[Matches, InlierSelection]:
+        """Stages 1-2: putative matches and the multi-homography inliers among them."""
+        matches = self.matcher.match(ff, df, ff_valid, df_valid)
+        if len(matches) < MIN_MATCHES:
+            raise AlignmentError(
+                f"only {len(matches)} feature matches between FF and DF (need {MIN_MATCHES}): "
+                "the images share too little texture or do not overlap; point the cameras so "
+                "that the floor ahead is seen by both, and light the scene"
+            )
+        selection = self.inliers.select(matches.df, matches.ff)
+        if selection.mask.sum() < MIN_INLIERS:
+            raise AlignmentError(
+                f"only {selection.mask.sum()} of {len(matches)} matches are geometrically "
+                f"consistent (need {MIN_INLIERS}): the images do not seem to overlap; check "
+                "that both cameras see the floor just ahead of the robot"
+            )
+        return matches, selection
+
+    def align(self, ff: np.ndarray, df: np.ndarray) -> AlignmentModel:
+        started = time.perf_counter()
+        ff = check_image(ff, "FF")
+        df = check_image(df, "DF")
+        ff_valid, df_valid = valid_mask(ff), valid_mask(df)
+        ff_size = (ff.shape[1], ff.shape[0])
+        df_size = (df.shape[1], df.shape[0])
+
+        matches, selection = self.match(ff, df, ff_valid, df_valid)
+        inl = matches.subset(selection.mask)
+        Hg = fit_homography(inl.df, inl.ff)
+        ff_pts, df_pts = inl.ff, inl.df
+        ff_mesh, df_mesh = self.warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
+        dense = 0
+        warp = self.warp
+        for _ in range(self.refinements if self.densifier else 0):
+            add_ff, add_df = self.densifier.correspondences(ff, df, df_mesh, ff_valid, df_valid)
+            if len(add_ff) == 0:
+                break
+            dense = len(add_ff)
+            ff_pts = np.concatenate([inl.ff, add_ff])
+            df_pts = np.concatenate([inl.df, add_df])
+            warp = replace(self.warp, sigma=self.dense_sigma)
+            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
+
+        ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
+        model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid)
+        residual = check_residual(model, ff_pts, df_pts)
+        model.inlier_matches = (inl.ff.copy(), inl.df.copy())
+        model.stats.update(
+            matches=len(matches),
+            inliers=len(inl),
+            inlier_hypotheses=selection.hypotheses,
+            inlier_models=selection.models,
+            dense_correspondences=dense,
+            correspondences=len(ff_pts),
+            residual_px=float(np.sqrt(np.mean(residual**2))),
+            residual_p90_px=float(np.percentile(residual, 90)),
+            seconds=time.perf_counter() - started,
+            far_model=warp.far,
+            weight=warp.weight,
+        )
+        return model
+
+
+def check_residual(model: AlignmentModel, ff_pts: np.ndarray, df_pts: np.ndarray) -> np.ndarray:
+    """Per-correspondence canvas distance |map_ff - map_df| (px); :class:`AlignmentError` when
+    its RMS exceeds MAX_RESIDUAL or a correspondence misses the canvas."""
+    gap = np.linalg.norm(model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1)
+    rms = float(np.sqrt(np.mean(gap**2)))
+    if not np.isfinite(rms) or rms > MAX_RESIDUAL:
+        raise AlignmentError(
+            f"the alignment residual is {rms:.1f} px RMS (limit {MAX_RESIDUAL:g}): the matches "
+            "do not fit one smooth warp; retry with a static, well-textured scene"
+        )
+    return gap
+
+
+def upright_layout(ff_mesh: MeshWarp, df_mesh: MeshWarp) -> tuple[MeshWarp, MeshWarp]:
+    """Undo any similarity the warp applied to FF, so FF is upright at its own resolution.
+
+    With ``weight="distance"`` FF is already the identity and this changes nothing; with the
+    paper's u-axis weights FF is warped by R = H Hl^-1 and we map its best similarity back.
+    """
+    grid = MeshWarp.grid(ff_mesh.image_size, ff_mesh.step).reshape(-1, 2)
+    placed = ff_mesh.vertices.reshape(-1, 2)
+    ok = np.isfinite(placed).all(1)
+    S = fit_similarity(placed[ok], grid[ok])
+
+    def moved(mesh: MeshWarp) -> MeshWarp:
+        v = mesh.vertices.reshape(-1, 2)
+        return MeshWarp(
+            mesh.image_size, mesh.step, (v @ S[:2, :2].T + S[:2, 2]).reshape(mesh.vertices.shape)
+        )
+
+    return moved(ff_mesh), moved(df_mesh)
+
+
+def canvas_model(
+    ff_mesh: MeshWarp, df_mesh: MeshWarp, ff_valid: np.ndarray, df_valid: np.ndarray
+) -> AlignmentModel:
+    """Translate both meshes so the canvas starts at (0, 0) and holds every valid pixel."""
+    corners = []
+    for mesh, valid in ((ff_mesh, ff_valid), (df_mesh, df_valid)):
+        g = MeshWarp.grid(mesh.image_size, mesh.step).reshape(-1, 2)
+        h, w = valid.shape
+        xi = np.clip(np.round(g[:, 0]).astype(int), 0, w - 1)
+        yi = np.clip(np.round(g[:, 1]).astype(int), 0, h - 1)
+        near = _near_valid(valid, mesh.step)[yi, xi]
+        v = mesh.vertices.reshape(-1, 2)[near]
+        if not np.isfinite(v).all():
+            raise AlignmentError(
+                "the warp sends part of an image to infinity (the overlap is too small or the "
+                "matches are degenerate); aim the cameras for a larger shared view"
+            )
+        corners.append(v)
+    pts = np.concatenate(corners)
+    lo = np.floor(pts.min(axis=0))
+    hi = np.ceil(pts.max(axis=0))
+    size = (hi - lo + 1).astype(int)
+    area_in = ff_valid.size + df_valid.size
+    if size[0] * size[1] > MAX_CANVAS_FACTOR * area_in:
+        raise AlignmentError(
+            f"the stitched canvas would be {size[0]}x{size[1]} pixels, over "
+            f"{MAX_CANVAS_FACTOR:g}x the two inputs together: the alignment is degenerate "
+            "(too little or too distorted overlap)"
+        )
+    offset = -lo
+    warps = {"ff": ff_mesh.translated(offset), "df": df_mesh.translated(offset)}
+    return AlignmentModel((int(size[0]), int(size[1])), warps, {"ff": ff_valid, "df": df_valid})
+
+
+def _near_valid(valid: np.ndarray, step: float) -> np.ndarray:
+    return (
+        cv2.dilate(valid.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=int(step // 2)) > 0
+    )
+
+
+def align(ff: np.ndarray, df: np.ndarray, **options) -> AlignmentModel:
+    """Align a forward wide-angle (FF) and a downward fisheye (DF) BGR uint8 image.
+
+    Keyword options override :class:`Aligner` fields. Raises :class:`AlignmentError` with a
+    message saying what is wrong and what to try.
+    """
+    return Aligner(**options).align(ff, df)

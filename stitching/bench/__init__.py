@@ -1,0 +1,1 @@
+"""Benchmarks behind ``telestitch bench``: each prints a table of measured figures."""

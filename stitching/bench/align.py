@@ -1,0 +1,186 @@
+"""``telestitch bench align``: alignment quality on the ground-truth rigs, ours beside references.
+
+Per rig and method: RMSE and p90 of the scale-normalised alignment error over every true
+correspondence, the far-field anisotropy of FF and DF, FF's tilt and scale far from the
+overlap, coverage of both images, and seconds. References, on the same putative matches:
+one global homography (SIFT + MAGSAC) and plain APAP (Moving DLT without integration).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import quality
+from ..align import Aligner
+from ..errors import AlignmentError
+from ..integration import IntegratedWarp
+from ..mesh import MeshWarp
+
+#: Acceptance bounds of issue 2, printed beside the figures.
+BOUNDS = {"rmse": 1.5, "p90": 2.0, "aniso": 0.15, "coverage": 0.98, "tilt": 10.0, "seconds": 2.0}
+
+
+@dataclass
+class Row:
+    rig: str
+    method: str
+    rmse: float = float("nan")
+    p90: float = float("nan")
+    lost: float = float("nan")  # share of true pairs that miss the canvas
+    aniso_ff: float = float("nan")
+    aniso_df: float = float("nan")
+    ff_scale: float = float("nan")
+    ff_tilt: float = float("nan")
+    cov_ff: float = float("nan")
+    cov_df: float = float("nan")
+    ff_above: bool = False
+    seconds: float = float("nan")
+    error: str = ""
+
+    def passes(self) -> bool:
+        return (
+            not self.error
+            and self.rmse <= BOUNDS["rmse"]
+            and self.p90 <= BOUNDS["p90"]
+            and self.aniso_ff <= BOUNDS["aniso"]
+            and self.aniso_df <= BOUNDS["aniso"]
+            and min(self.cov_ff, self.cov_df) >= BOUNDS["coverage"]
+            and abs(self.ff_tilt) <= BOUNDS["tilt"]
+            and 0.8 <= self.ff_scale <= 1.25
+            and self.ff_above
+            and self.seconds <= BOUNDS["seconds"]
+        )
+
+
+def measure(rig_name: str, method: str, mapper, pair, seconds: float) -> Row:
+    err = quality.alignment_errors(mapper, pair.truth_ff, pair.truth_df)
+    finite = err[np.isfinite(err)]
+    ff_far = quality.far_field(mapper, "ff", pair.ff_valid, pair.truth_ff)
+    df_far = quality.far_field(mapper, "df", pair.df_valid, pair.truth_df)
+    ff_c = mapper.map_points("ff", quality.valid_points(pair.ff_valid, 8))
+    df_c = mapper.map_points("df", quality.far_field_points(pair.df_valid, pair.truth_df, 8))
+    above = bool(np.nanmean(ff_c[:, 1]) < np.nanmean(df_c[:, 1])) if len(df_c) else True
+    return Row(
+        rig_name,
+        method,
+        rmse=float(np.sqrt(np.mean(finite**2))) if len(finite) else float("nan"),
+        p90=float(np.percentile(finite, 90)) if len(finite) else float("nan"),
+        lost=float(1 - len(finite) / max(len(err), 1)),
+        aniso_ff=ff_far.anisotropy,
+        aniso_df=df_far.anisotropy,
+        ff_scale=ff_far.scale,
+        ff_tilt=ff_far.tilt_deg,
+        cov_ff=quality.coverage(mapper, "ff", pair.ff_valid),
+        cov_df=quality.coverage(mapper, "df", pair.df_valid),
+        ff_above=above,
+        seconds=seconds,
+    )
+
+
+def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
+    """The global-homography and plain-APAP rows, on our putative matches."""
+    from ..images import valid_mask
+
+    ff_valid, df_valid = valid_mask(pair.ff), valid_mask(pair.df)
+    matches, selection = aligner.match(pair.ff, pair.df, ff_valid, df_valid)
+    ff_size = pair.ff.shape[1::-1]
+    df_size = pair.df.shape[1::-1]
+    identity = MeshWarp.from_function(ff_size, 8, lambda q: q)
+    rows = []
+    t = time.perf_counter()
+    Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
+    seconds = time.perf_counter() - t
+    if Hg is None:
+        rows.append(Row(rig_name, "global H (MAGSAC)", error="MAGSAC found no homography"))
+    else:
+        from ..dlt import apply_homography
+
+        df_mesh = MeshWarp.from_function(df_size, 8, lambda p: apply_homography(Hg, p))
+        rows.append(
+            measure(
+                rig_name, "global H (MAGSAC)", quality.MeshPair(identity, df_mesh), pair, seconds
+            )
+        )
+    inl = matches.subset(selection.mask)
+    t = time.perf_counter()
+    apap = IntegratedWarp(weight="none")
+    _, df_mesh = apap.build(inl.df, inl.ff, None, df_size, ff_size, df_valid)
+    seconds = time.perf_counter() - t
+    rows.append(
+        measure(rig_name, "APAP (MDLT)", quality.MeshPair(identity, df_mesh), pair, seconds)
+    )
+    return rows
+
+
+def run(
+    rig_names: list[str] | None = None, noise_sigma: float = 1.0, paper: bool = True
+) -> list[Row]:
+    from ..scenes import RIGS, render_pair
+
+    rows: list[Row] = []
+    for name in rig_names or list(RIGS):
+        pair = render_pair(RIGS[name], noise_sigma=noise_sigma, seed=0)
+        methods = [("telestitch", Aligner())]
+        if paper:
+            methods.append(
+                ("paper eqs. 8-9", Aligner(warp=IntegratedWarp(far="global", weight="u-axis")))
+            )
+        for label, aligner in methods:
+            t = time.perf_counter()
+            try:
+                model = aligner.align(pair.ff, pair.df)
+            except AlignmentError as exc:
+                rows.append(Row(name, label, error=str(exc)[:60]))
+                continue
+            rows.append(measure(name, label, model, pair, time.perf_counter() - t))
+        rows.extend(references(name, pair, Aligner()))
+    return rows
+
+
+def format_rows(rows: list[Row]) -> str:
+    head = (
+        f"{'rig':<16}{'method':<20}{'RMSE':>7}{'p90':>7}{'lost':>6}{'anisoFF':>8}{'anisoDF':>8}"
+        f"{'FFscale':>8}{'FFtilt':>7}{'covFF':>6}{'covDF':>6}{'FFup':>5}{'sec':>6}  ok"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if r.error:
+            lines.append(f"{r.rig:<16}{r.method:<20}  failed: {r.error}")
+            continue
+        ok = "PASS" if r.passes() else ("-" if r.method != "telestitch" else "FAIL")
+        lines.append(
+            f"{r.rig:<16}{r.method:<20}{r.rmse:7.2f}{r.p90:7.2f}{r.lost:6.2f}{r.aniso_ff:8.3f}"
+            f"{r.aniso_df:8.3f}{r.ff_scale:8.2f}{r.ff_tilt:7.1f}{r.cov_ff:6.3f}{r.cov_df:6.3f}"
+            f"{'yes' if r.ff_above else 'no':>5}{r.seconds:6.2f}  {ok}"
+        )
+    lines.append(
+        "bounds: RMSE<=1.5 px, p90<=2.0 px, aniso<=0.15, coverage>=0.98, |FF tilt|<=10 deg, "
+        "FF scale 0.8-1.25, FF above DF, align<=2.0 s (one core)"
+    )
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    # Acceptance is for one core: pin the process and OpenCV's thread pool to it.
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    cv2.setNumThreads(1)
+    rows = run(args.rig or None, args.noise, paper=not args.no_paper)
+    print(format_rows(rows))
+    ours = [r for r in rows if r.method == "telestitch"]
+    return 0 if all(r.passes() for r in ours) else 1
+
+
+def add_command(bench_subparsers) -> None:
+    p = bench_subparsers.add_parser(
+        "align", help="alignment accuracy and shape on ground-truth rigs"
+    )
+    p.add_argument("--rig", action="append", help="only this rig (repeatable)")
+    p.add_argument("--noise", type=float, default=1.0, help="sensor noise sigma, grey levels")
+    p.add_argument("--no-paper", action="store_true", help="skip the paper-integration row")
+    p.set_defaults(func=main)

@@ -1,0 +1,150 @@
+"""Stage 2: multi-homography inlier selection (paper sec. 3.1.1, eq. 1).
+
+A single global homography cannot explain matches between a wide-angle and a fisheye image:
+the lens distortions make the mapping only *locally* projective. So instead of one RANSAC
+model we generate M homography hypotheses from minimal samples (s = 4) by conditional
+(guided) sampling, and keep every match that a well-supported hypothesis explains.
+
+Guided sampling: each match i ranks the hypotheses by residual; h^i_{1:m} are its m best.
+The conditional inlier probability of eq. 1, f(F_i, F_j) = |h^i_{1:m} ∩ h^j_{1:m}| / m, is high
+for matches explained by the same hypotheses (same local surface patch), so after drawing a
+first match at random the rest of the sample is drawn with probability proportional to the
+product of f with the matches already drawn. After M0 purely random hypotheses the sampler
+only proposes hypotheses made of mutually consistent matches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dlt import apply_homography, fit_homographies_minimal, fit_homography
+
+
+@dataclass(frozen=True)
+class InlierSelection:
+    """Which matches are inliers, and the hypotheses that explain them."""
+
+    mask: np.ndarray  # (N,) bool
+    hypotheses: int  # number generated (M)
+    models: int  # hypotheses kept in the greedy cover
+
+
+def transfer_residuals(H: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """|H src - dst| in pixels for a stack of K homographies: (N, K); inf where undefined."""
+    homogeneous = np.concatenate([src, np.ones((len(src), 1))], axis=1)
+    mapped = np.einsum("kij,nj->nki", H, homogeneous)
+    depth = mapped[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = mapped[..., :2] / depth[..., None]
+        r = np.linalg.norm(xy - dst[:, None, :], axis=2)
+    r[~(depth > 1e-12) | ~np.isfinite(r)] = np.inf
+    return r
+
+
+class MultiHomographyInliers:
+    """Multi-homography inlier selection with the paper's parameters s=4, M0=10, M=500.
+
+    ``threshold`` is the transfer error in destination pixels under which a match supports a
+    hypothesis; ``min_support`` the number of new matches a hypothesis must explain to be kept;
+    ``top_fraction`` sets m = ceil(top_fraction * hypotheses so far) in eq. 1; the preference
+    lists are refreshed every ``refresh`` hypotheses.
+    """
+
+    def __init__(
+        self,
+        sample_size: int = 4,
+        initial: int = 10,
+        hypotheses: int = 500,
+        threshold: float = 3.0,
+        min_support: int = 8,
+        top_fraction: float = 0.1,
+        refresh: int = 20,
+        max_matches: int = 1500,
+        seed: int = 0,
+    ):
+        self.sample_size = sample_size
+        self.initial = initial
+        self.hypotheses = hypotheses
+        self.threshold = threshold
+        self.min_support = min_support
+        self.top_fraction = top_fraction
+        self.refresh = refresh
+        self.max_matches = max_matches
+        self.seed = seed
+
+    def select(self, src: np.ndarray, dst: np.ndarray) -> InlierSelection:
+        n = len(src)
+        if n < self.sample_size + 4:
+            return InlierSelection(np.zeros(n, bool), 0, 0)
+        rng = np.random.default_rng(self.seed)
+        # Matches beyond max_matches are only scored, not sampled: sampling cost is O(N^2).
+        pool = np.arange(n) if n <= self.max_matches else rng.choice(n, self.max_matches, False)
+        residuals = self._generate(src[pool], dst[pool], rng)
+        models = self._cover(src, dst, pool, residuals)
+        mask = np.zeros(n, bool)
+        for H in models:
+            mask |= transfer_residuals(H[None], src, dst)[:, 0] < self.threshold
+        return InlierSelection(mask, residuals.shape[1], len(models))
+
+    def _generate(self, src, dst, rng) -> np.ndarray:
+        """Residuals (N, M) of the N pool matches to M guided hypotheses."""
+        n, s = len(src), self.sample_size
+        samples = [rng.choice(n, s, replace=False) for _ in range(self.initial)]
+        residuals = transfer_residuals(self._fit(src, dst, samples), src, dst)
+        while residuals.shape[1] < self.hypotheses:
+            k = residuals.shape[1]
+            m = max(1, int(np.ceil(self.top_fraction * k)))
+            top = np.argpartition(residuals, m - 1, axis=1)[:, :m]
+            preference = np.zeros((n, k), np.float32)
+            np.put_along_axis(preference, top, 1.0, axis=1)
+            batch = min(self.refresh, self.hypotheses - k)
+            samples = [self._guided_sample(preference, m, rng) for _ in range(batch)]
+            new = transfer_residuals(self._fit(src, dst, samples), src, dst)
+            residuals = np.concatenate([residuals, new], axis=1)
+        return residuals
+
+    def _guided_sample(self, preference: np.ndarray, m: int, rng) -> np.ndarray:
+        n = len(preference)
+        chosen = [int(rng.integers(n))]
+        weight = np.ones(n)
+        for _ in range(self.sample_size - 1):
+            # f(F_i, F_j) of eq. 1 for the last chosen i against every j.
+            weight = weight * (preference @ preference[chosen[-1]]) / m
+            weight[chosen] = 0.0
+            total = weight.sum()
+            if total <= 0:
+                weight = np.ones(n)
+                weight[chosen] = 0.0
+                total = weight.sum()
+            chosen.append(int(rng.choice(n, p=weight / total)))
+        return np.array(chosen)
+
+    @staticmethod
+    def _fit(src, dst, samples) -> np.ndarray:
+        idx = np.array(samples)
+        return fit_homographies_minimal(src[idx], dst[idx])
+
+    def _cover(self, src, dst, pool, residuals) -> list[np.ndarray]:
+        """Greedy cover: repeatedly keep the hypothesis explaining most unexplained matches,
+        re-fitted by DLT to its support (which grows the set a minimal sample found)."""
+        support = residuals < self.threshold
+        explained = np.zeros(len(pool), bool)
+        models: list[np.ndarray] = []
+        while True:
+            gain = (support & ~explained[:, None]).sum(axis=0)
+            best = int(np.argmax(gain))
+            if gain[best] < self.min_support:
+                return models
+            members = support[:, best]
+            H = fit_homography(src[pool[members]], dst[pool[members]])
+            refit = np.linalg.norm(apply_homography(H, src[pool]) - dst[pool], axis=1)
+            grown = np.nan_to_num(refit, nan=np.inf) < self.threshold
+            if grown.sum() < members.sum():
+                # The refit drifted (a few members far apart): keep the minimal-sample model.
+                grown = members
+                H = fit_homography(src[pool[members]], dst[pool[members]])
+            models.append(H)
+            explained |= grown
+            support[:, best] = False

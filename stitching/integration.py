@@ -1,0 +1,152 @@
+"""Stage 5: the integrated multi-homography warp (paper eqs. 8-9) and its far-field model.
+
+Frames: the FDF canvas keeps the FF image upright at its own resolution, so FF is the
+*reference* image and DF the image that is warped onto it. (The paper warps the wide-angle
+image onto the fisheye; we swap the roles of I and I' so the talking-head view is untouched.
+The equations are the same.) All homographies here map DF pixels to FF pixels.
+
+For a DF position p the warp is H(p) = w(p) Hl(p) + (1 - w(p)) Hf (eq. 8): the Moving-DLT local
+homography Hl where the images overlap, a far-field model Hf elsewhere. The reference image is
+warped by R = H Hl^-1 so that the overlap stays aligned; where w = 1, R is the identity.
+
+Two choices, both measured by ``telestitch bench align``:
+- ``far="global"`` takes Hf = Hg, the paper's global homography. For a forward and a downward
+  camera Hg is strongly projective (the two optical axes are ~60-90 degrees apart): its
+  vanishing line cuts through the DF image, so it stretches and folds the DF far field.
+- ``far="similarity"`` takes Hf = S, the least-squares similarity of the correspondences, as
+  in adaptive as-natural-as-possible (AANAP) stitching: the DF far field keeps its shape.
+- ``weight="u-axis"`` is eq. 9: w = (u - u_m) / (u_M - u_m) along the DF coordinates rotated
+  by theta = atan2(h8, h7) of Hg (u grows towards the overlap).
+- ``weight="none"`` is plain APAP: w = 1 everywhere (a reference, not a choice).
+- ``weight="distance"`` keeps w = 1 on the whole overlap and lets it fall smoothly to 0 over
+  ``transition`` DF pixels away from it, in every direction (the fisheye overlaps FF along a
+  curved crescent, not along one axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .dlt import apply_homography, moving_dlt
+from .mesh import MeshWarp
+
+
+def fit_similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity (rotation, uniform scale, translation) src -> dst (Umeyama)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    u, sv, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    fix = np.diag([1.0, d])
+    rot = u @ fix @ vt
+    scale = (sv * np.diag(fix)).sum() / max((a**2).sum() / len(src), 1e-12)
+    S = np.eye(3)
+    S[:2, :2] = scale * rot
+    S[:2, 2] = mu_d - scale * rot @ mu_s
+    return S
+
+
+def _normalised(H: np.ndarray) -> np.ndarray:
+    corner = H[..., 2:3, 2:3]
+    return np.where(np.abs(corner) > 1e-12, H / np.where(corner == 0, 1, corner), H)
+
+
+def smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+@dataclass(frozen=True)
+class IntegratedWarp:
+    """Builds the DF and FF meshes (in FF pixel coordinates) from DF->FF correspondences.
+
+    ``sigma`` (px) and ``gamma`` are the Moving-DLT parameters of eq. 7; ``step`` the mesh
+    cell in px; ``overlap_reach`` how far (DF px) from a correspondence the overlap extends.
+    """
+
+    sigma: float = 12.0
+    gamma: float = 0.01
+    step: float = 8.0
+    far: str = "similarity"
+    weight: str = "distance"
+    transition: float = 80.0
+    overlap_reach: float = 24.0
+
+    def build(
+        self,
+        df_pts: np.ndarray,
+        ff_pts: np.ndarray,
+        Hg: np.ndarray,
+        df_size: tuple[int, int],
+        ff_size: tuple[int, int],
+        df_valid: np.ndarray,
+    ) -> tuple[MeshWarp, MeshWarp]:
+        """(ff_mesh, df_mesh), both mapping their image into FF pixel coordinates."""
+        grid = MeshWarp.grid(df_size, self.step)
+        centres = grid.reshape(-1, 2)
+        Hl = _normalised(moving_dlt(df_pts, ff_pts, centres, self.sigma, self.gamma))
+        far_model = Hg if self.far == "global" else fit_similarity(df_pts, ff_pts)
+        w = self._weights(centres, grid.shape[:2], Hl, Hg, df_pts, ff_size, df_valid)
+        H = w[:, None, None] * Hl + (1.0 - w[:, None, None]) * _normalised(far_model)
+        df_mesh = MeshWarp(
+            tuple(df_size), self.step, apply_homography(H, centres).reshape(grid.shape)
+        )
+        ff_mesh = self._reference_mesh(df_pts, ff_pts, Hg, far_model, ff_size, df_pts)
+        return ff_mesh, df_mesh
+
+    def _weights(self, centres, shape, Hl, Hg, df_pts, ff_size, df_valid) -> np.ndarray:
+        if self.weight == "none":
+            return np.ones(len(centres))
+        if self.weight == "u-axis":
+            return _u_axis_weight(centres, Hg)
+        inside = _overlap_vertices(centres, Hl, df_pts, ff_size, self.overlap_reach, df_valid)
+        outside = (~inside).reshape(shape).astype(np.uint8)
+        # Vertex distance (in DF px) to the nearest overlap vertex.
+        dist = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * self.step
+        return 1.0 - smoothstep(dist.reshape(-1) / self.transition)
+
+    def _reference_mesh(self, df_pts, ff_pts, Hg, far_model, ff_size, _) -> MeshWarp:
+        """The FF mesh, warped by R = H Hl^-1 (identity wherever w = 1)."""
+        grid = MeshWarp.grid(ff_size, self.step)
+        q = grid.reshape(-1, 2)
+        if self.weight != "u-axis":
+            return MeshWarp(tuple(ff_size), self.step, grid)
+        Hl = _normalised(moving_dlt(df_pts, ff_pts, q, self.sigma, self.gamma, centres_in="dst"))
+        p = apply_homography(np.linalg.inv(Hl), q)  # DF point seen at q
+        w = _u_axis_weight(np.nan_to_num(p), Hg)
+        H = w[:, None, None] * Hl + (1 - w[:, None, None]) * _normalised(far_model)
+        moved = apply_homography(H, np.nan_to_num(p))
+        moved[~np.isfinite(p).all(1)] = q[~np.isfinite(p).all(1)]
+        return MeshWarp(tuple(ff_size), self.step, moved.reshape(grid.shape))
+
+
+def _u_axis_weight(points: np.ndarray, Hg: np.ndarray) -> np.ndarray:
+    """Eq. 9: w = (u - u_m) / (u_M - u_m) with u along theta = atan2(h8, h7)."""
+    theta = np.arctan2(Hg[2, 1], Hg[2, 0])
+    u = points[:, 0] * np.cos(theta) + points[:, 1] * np.sin(theta)
+    return (u - u.min()) / max(u.max() - u.min(), 1e-9)
+
+
+def _overlap_vertices(centres, Hl, df_pts, ff_size, reach, df_valid) -> np.ndarray:
+    """DF vertices inside the valid DF region, near a correspondence, landing inside FF."""
+    w, h = ff_size
+    local = apply_homography(Hl, centres)
+    lands = (
+        np.isfinite(local).all(1)
+        & (local[:, 0] >= -0.5)
+        & (local[:, 0] <= w - 0.5)
+        & (local[:, 1] >= -0.5)
+        & (local[:, 1] <= h - 0.5)
+    )
+    hh, ww = df_valid.shape
+    xi = np.clip(np.round(centres[:, 0]).astype(int), 0, ww - 1)
+    yi = np.clip(np.round(centres[:, 1]).astype(int), 0, hh - 1)
+    mask = np.zeros((hh, ww), np.uint8)
+    pts = np.clip(np.round(df_pts).astype(int), 0, [ww - 1, hh - 1])
+    mask[pts[:, 1], pts[:, 0]] = 1
+    near = cv2.distanceTransform(1 - mask, cv2.DIST_L2, 3) <= reach
+    return lands & df_valid[yi, xi] & near[yi, xi]

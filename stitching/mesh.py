@@ -1,0 +1,148 @@
+"""A piecewise-affine mesh warp: where a regular grid of image vertices lands on the canvas.
+
+Every warp model (global homography, Moving DLT, the integrated multi-homography warp) is
+reduced to this one representation: vertices on a square grid of ``step`` pixels over the
+image, each with its canvas position; inside each grid cell the two triangles are mapped
+affinely. The forward map (image -> canvas, for ``map_points``) is barycentric interpolation;
+the inverse map (canvas -> image, for ``cv2.remap``) is built by rasterising the canvas
+triangles once, so the per-frame cost never depends on how the warp was found.
+With ``step`` = 8 px the piecewise-affine error of a smooth lens mapping is far below 0.1 px.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: Fixed-point bits of the vertex coordinates handed to the rasteriser.
+_SHIFT = 4
+
+
+@dataclass(frozen=True)
+class MeshWarp:
+    """``vertices[r, c]`` is the canvas position of image point (-0.5 + c*step, -0.5 + r*step).
+
+    ``image_size`` is (width, height) in pixels; pixel centres are at integer coordinates, so
+    the image domain is [-0.5, width - 0.5] x [-0.5, height - 0.5]. The grid covers it.
+    """
+
+    image_size: tuple[int, int]
+    step: float
+    vertices: np.ndarray  # (rows, cols, 2) float64 canvas pixels
+
+    @staticmethod
+    def grid(image_size: tuple[int, int], step: float) -> np.ndarray:
+        """(rows, cols, 2) image coordinates of the vertices of a grid covering the image."""
+        w, h = image_size
+        cols = int(np.ceil(w / step)) + 1
+        rows = int(np.ceil(h / step)) + 1
+        xs = -0.5 + step * np.arange(cols)
+        ys = -0.5 + step * np.arange(rows)
+        gx, gy = np.meshgrid(xs, ys)
+        return np.stack([gx, gy], axis=-1)
+
+    @classmethod
+    def from_function(cls, image_size, step, mapping) -> MeshWarp:
+        """Sample ``mapping`` ((N, 2) image points -> (N, 2) canvas points) at the vertices."""
+        g = cls.grid(image_size, step)
+        return cls(tuple(image_size), float(step), mapping(g.reshape(-1, 2)).reshape(g.shape))
+
+    def translated(self, offset: np.ndarray) -> MeshWarp:
+        return MeshWarp(self.image_size, self.step, self.vertices + np.asarray(offset, float))
+
+    def _locate(self, points: np.ndarray):
+        """Cell indices, in-cell coordinates (a, b) in [0, 1] and the inside-domain mask."""
+        w, h = self.image_size
+        x = points[:, 0] + 0.5
+        y = points[:, 1] + 0.5
+        inside = (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
+        rows, cols = self.vertices.shape[:2]
+        fx = np.where(inside, x, 0) / self.step
+        fy = np.where(inside, y, 0) / self.step
+        c = np.clip(np.floor(fx).astype(int), 0, cols - 2)
+        r = np.clip(np.floor(fy).astype(int), 0, rows - 2)
+        return r, c, fx - c, fy - r, inside
+
+    def map_points(self, points: np.ndarray) -> np.ndarray:
+        """Canvas positions of (N, 2) image points; NaN rows outside the image domain."""
+        points = np.asarray(points, float).reshape(-1, 2)
+        r, c, a, b, inside = self._locate(points)
+        v = self.vertices
+        v00, v01, v10, v11 = v[r, c], v[r, c + 1], v[r + 1, c], v[r + 1, c + 1]
+        lower = (a + b) <= 1.0
+        a_, b_ = a[:, None], b[:, None]
+        first = v00 + a_ * (v01 - v00) + b_ * (v10 - v00)
+        second = v11 + (1 - a_) * (v10 - v11) + (1 - b_) * (v01 - v11)
+        out = np.where(lower[:, None], first, second)
+        out[~inside] = np.nan
+        return out
+
+    def jacobians(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2, 2) Jacobians d(canvas)/d(image) of the affine piece holding each point."""
+        points = np.asarray(points, float).reshape(-1, 2)
+        r, c, a, b, inside = self._locate(points)
+        v = self.vertices
+        v00, v01, v10, v11 = v[r, c], v[r, c + 1], v[r + 1, c], v[r + 1, c + 1]
+        lower = ((a + b) <= 1.0)[:, None]
+        d_dx = np.where(lower, v01 - v00, v11 - v10) / self.step
+        d_dy = np.where(lower, v10 - v00, v11 - v01) / self.step
+        jac = np.stack([d_dx, d_dy], axis=2)
+        jac[~inside] = np.nan
+        return jac
+
+    def triangles(self):
+        """Canvas (T, 3, 2) and image (T, 3, 2) triangles of the mesh, two per cell."""
+        v = self.vertices
+        g = self.grid(self.image_size, self.step)
+
+        def split(a):
+            lower = np.stack([a[:-1, :-1], a[:-1, 1:], a[1:, :-1]], axis=2)
+            upper = np.stack([a[1:, 1:], a[1:, :-1], a[:-1, 1:]], axis=2)
+            return np.concatenate([lower.reshape(-1, 3, 2), upper.reshape(-1, 3, 2)])
+
+        return split(v), split(g)
+
+    def inverse_maps(
+        self, canvas_size: tuple[int, int], source_valid: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Float32 (H, W) ``map_x, map_y`` for ``cv2.remap``: the image pixel each canvas pixel
+        shows, -1 where no triangle covers it. Triangles whose three image vertices all lie
+        outside ``source_valid`` (e.g. the black surround of a fisheye) are skipped."""
+        width, height = canvas_size
+        canvas_tri, image_tri = self.triangles()
+        keep = np.isfinite(canvas_tri).all(axis=(1, 2))
+        if source_valid is not None:
+            keep &= _touches_mask(image_tri, source_valid, self.step)
+        canvas_tri, image_tri = canvas_tri[keep], image_tri[keep]
+        ones = np.ones((len(canvas_tri), 1, 3))
+        C = np.concatenate([canvas_tri.transpose(0, 2, 1), ones], axis=1)
+        det = np.linalg.det(C)
+        good = np.abs(det) > 1e-9
+        canvas_tri, image_tri, C = canvas_tri[good], image_tri[good], C[good]
+        affine = image_tri.transpose(0, 2, 1) @ np.linalg.inv(C)  # (T, 2, 3) canvas -> image
+        labels = np.full((height, width), -1, np.int32)
+        fixed = np.round(canvas_tri * (1 << _SHIFT)).astype(np.int32)
+        lo = fixed.min(axis=1) >> _SHIFT
+        hi = fixed.max(axis=1) >> _SHIFT
+        visible = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
+        for t in np.flatnonzero(visible):
+            cv2.fillConvexPoly(labels, fixed[t], int(t), lineType=cv2.LINE_8, shift=_SHIFT)
+        ys, xs = np.nonzero(labels >= 0)
+        lab = labels[ys, xs]
+        map_x = np.full((height, width), -1.0, np.float32)
+        map_y = np.full((height, width), -1.0, np.float32)
+        A = affine[lab]
+        map_x[ys, xs] = A[:, 0, 0] * xs + A[:, 0, 1] * ys + A[:, 0, 2]
+        map_y[ys, xs] = A[:, 1, 0] * xs + A[:, 1, 1] * ys + A[:, 1, 2]
+        return map_x, map_y
+
+
+def _touches_mask(image_tri: np.ndarray, mask: np.ndarray, step: float) -> np.ndarray:
+    """Triangles with a vertex within one cell of a True pixel of ``mask``."""
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=int(step) + 1)
+    h, w = mask.shape
+    x = np.clip(np.round(image_tri[..., 0]).astype(int), 0, w - 1)
+    y = np.clip(np.round(image_tri[..., 1]).astype(int), 0, h - 1)
+    return grown[y, x].any(axis=1).astype(bool)

@@ -1,0 +1,113 @@
+"""The public alignment API on a real pair, and every bad-input case (issue 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import stitching
+from stitching.align import canvas_model, check_residual
+from stitching.images import read_image
+from stitching.mesh import MeshWarp
+
+from .shared_data import real_image
+
+
+def test_model_maps_inliers_together_and_reports_stats(carpark_model):
+    model = carpark_model
+    ff_pts, df_pts = model.inlier_matches
+    gap = np.linalg.norm(model.map_points("ff", ff_pts) - model.map_points("df", df_pts), axis=1)
+    assert np.median(gap) < 1.0
+    for key in ("matches", "inliers", "residual_px", "seconds", "dense_correspondences"):
+        assert key in model.stats
+    assert model.stats["inliers"] <= model.stats["matches"]
+
+
+def test_save_load_round_trips_exactly(carpark_model, tmp_path):
+    path = tmp_path / "model.npz"
+    carpark_model.save(path)
+    loaded = stitching.AlignmentModel.load(path)
+    assert loaded.canvas_size == carpark_model.canvas_size
+    assert loaded.stats == carpark_model.stats
+    for name in ("ff", "df"):
+        assert np.array_equal(loaded.warps[name].vertices, carpark_model.warps[name].vertices)
+        assert np.array_equal(loaded.valid[name], carpark_model.valid[name])
+        a, b = loaded.tables(name), carpark_model.tables(name)
+        assert a.roi == b.roi
+        assert np.array_equal(a.map1, b.map1) and np.array_equal(a.map2, b.map2)
+
+
+def test_load_rejects_a_file_that_is_not_a_model(tmp_path):
+    path = tmp_path / "junk.npz"
+    path.write_bytes(b"not a model")
+    with pytest.raises(stitching.AlignmentError, match="not a telestitch alignment model"):
+        stitching.AlignmentModel.load(path)
+
+
+def test_map_points_gives_nan_off_the_canvas(carpark_model):
+    w, h = carpark_model.image_size("ff")
+    pts = np.array([[w / 2, h / 2], [-50.0, 10.0], [w + 100.0, 10.0], [10.0, h + 5.0]])
+    out = carpark_model.map_points("ff", pts)
+    assert np.isfinite(out[0]).all()
+    assert np.isnan(out[1:]).all()
+
+
+def test_warp_tables_cover_each_image(carpark_model):
+    for name in ("ff", "df"):
+        t = carpark_model.tables(name)
+        x0, y0, x1, y1 = t.roi
+        assert t.mask.shape == (y1 - y0, x1 - x0) and t.mask.mean() > 0.5
+
+
+def test_unreadable_file(tmp_path):
+    with pytest.raises(stitching.AlignmentError, match="no such file"):
+        read_image(tmp_path / "missing.jpg")
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\x00garbage")
+    with pytest.raises(stitching.AlignmentError, match="not an image"):
+        read_image(bad)
+
+
+@pytest.mark.parametrize(
+    ("image", "message"),
+    [
+        (np.zeros((480, 640, 3), np.float32), "dtype float32"),
+        (np.zeros((480, 640, 4), np.uint8), r"shape \(480, 640, 4\)"),
+        (np.zeros((20, 20, 3), np.uint8), "at least"),
+        (np.full((480, 640, 3), 128, np.uint8), "blank"),
+        ([[1, 2], [3, 4]], "numpy array"),
+    ],
+)
+def test_bad_arrays(image, message, carpark):
+    with pytest.raises(stitching.AlignmentError, match=message):
+        stitching.align(image, carpark[1])
+    with pytest.raises(stitching.AlignmentError, match=message):
+        stitching.align(carpark[0], image)
+
+
+def test_too_few_matches(carpark):
+    smooth = np.zeros((480, 640, 3), np.uint8)
+    smooth[:] = np.linspace(40, 200, 640, dtype=np.uint8)[None, :, None]
+    with pytest.raises(stitching.AlignmentError, match="feature matches"):
+        stitching.align(smooth, carpark[1])
+
+
+def test_images_that_do_not_overlap():
+    a = real_image("textures/boat1.jpg")
+    b = real_image("textures/newspaper1.jpg")
+    with pytest.raises(stitching.AlignmentError, match="overlap|matches"):
+        stitching.align(a, b)
+
+
+def test_absurd_residual_is_refused(carpark_model):
+    ff_pts, df_pts = carpark_model.inlier_matches
+    with pytest.raises(stitching.AlignmentError, match="residual"):
+        check_residual(carpark_model, ff_pts, df_pts + 25.0)
+
+
+def test_absurd_canvas_is_refused():
+    valid = np.ones((480, 640), bool)
+    ff = MeshWarp.from_function((640, 480), 8, lambda q: q)
+    huge = MeshWarp.from_function((640, 480), 8, lambda p: p * 6.0)
+    with pytest.raises(stitching.AlignmentError, match="canvas would be"):
+        canvas_model(ff, huge, valid, valid)

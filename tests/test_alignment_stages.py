@@ -1,0 +1,106 @@
+"""Unit tests of the alignment stages, each alone (issue 2 acceptance)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stitching.dlt import apply_homography, fit_homography, moving_dlt
+from stitching.inliers import MultiHomographyInliers
+from stitching.integration import fit_similarity
+from stitching.mesh import MeshWarp
+
+H_TRUE = np.array([[1.08, 0.06, 31.0], [-0.03, 0.92, -12.5], [1.2e-4, -2.1e-4, 1.0]])
+
+
+def test_normalised_dlt_recovers_known_homography_from_exact_points():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 640, (40, 2))
+    H = fit_homography(src, apply_homography(H_TRUE, src))
+    assert np.abs(H - H_TRUE).max() < 1e-6
+
+
+def test_dlt_needs_four_points():
+    with pytest.raises(ValueError, match="at least 4"):
+        fit_homography(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+def test_moving_dlt_with_constant_weights_equals_dlt():
+    rng = np.random.default_rng(1)
+    src = rng.uniform(0, 640, (60, 2))
+    # Noisy points, so the two fits only agree if the weighting is really uniform.
+    dst = apply_homography(H_TRUE, src) + rng.normal(0, 2.0, (60, 2))
+    Hg = fit_homography(src, dst)
+    centres = rng.uniform(0, 640, (7, 2))
+    local = moving_dlt(src, dst, centres, sigma=10.0, gamma=1.0)
+    assert np.abs(local - Hg).max() < 1e-6
+
+
+def test_moving_dlt_is_local():
+    """With a small sigma each centre follows the homography of the points around it."""
+    rng = np.random.default_rng(2)
+    H2 = H_TRUE.copy()
+    H2[0, 2] += 25.0
+    left, right = rng.uniform([0, 0], [200, 480], (80, 2)), rng.uniform([440, 0], [640, 480], (80, 2))
+    src = np.vstack([left, right])
+    dst = np.vstack([apply_homography(H_TRUE, left), apply_homography(H2, right)])
+    local = moving_dlt(src, dst, np.array([[100.0, 240.0], [540.0, 240.0]]), sigma=40, gamma=1e-6)
+    probe = np.array([[100.0, 240.0]])
+    assert np.abs(apply_homography(local[0], probe) - apply_homography(H_TRUE, probe)).max() < 0.05
+    probe = np.array([[540.0, 240.0]])
+    assert np.abs(apply_homography(local[1], probe) - apply_homography(H2, probe)).max() < 0.05
+
+
+def test_inlier_selection_keeps_true_inliers_of_two_planes_among_half_outliers():
+    rng = np.random.default_rng(3)
+    H1 = np.array([[1.0, 0.02, 40], [0.01, 1.0, -20], [1e-4, 0, 1]])
+    H2 = np.array([[0.9, -0.1, 200], [0.05, 1.1, -60], [-2e-4, 1e-4, 1]])
+    a = rng.uniform(0, 320, (150, 2))
+    b = rng.uniform(320, 640, (150, 2))
+    src = np.vstack([a, b])
+    dst = np.vstack([apply_homography(H1, a), apply_homography(H2, b)])
+    dst += rng.normal(0, 0.5, dst.shape)
+    outlier_src = rng.uniform(0, 640, (300, 2))
+    outlier_dst = rng.uniform(0, 640, (300, 2))
+    selection = MultiHomographyInliers().select(
+        np.vstack([src, outlier_src]), np.vstack([dst, outlier_dst])
+    )
+    assert selection.mask[:300].mean() >= 0.9
+    assert selection.mask[300:].mean() <= 0.05
+    assert selection.hypotheses == 500
+
+
+def test_similarity_fit_recovers_rotation_scale_translation():
+    angle, scale = np.radians(35.0), 1.7
+    S = np.array(
+        [
+            [scale * np.cos(angle), -scale * np.sin(angle), 12.0],
+            [scale * np.sin(angle), scale * np.cos(angle), -40.0],
+            [0, 0, 1],
+        ]
+    )
+    src = np.random.default_rng(4).uniform(0, 100, (20, 2))
+    assert np.abs(fit_similarity(src, apply_homography(S, src)) - S).max() < 1e-9
+
+
+def test_mesh_forward_and_inverse_maps_agree_with_the_homography():
+    mesh = MeshWarp.from_function((640, 480), 8, lambda p: apply_homography(H_TRUE, p))
+    pts = np.random.default_rng(5).uniform(5, 470, (500, 2))
+    assert np.abs(mesh.map_points(pts) - apply_homography(H_TRUE, pts)).max() < 0.02
+    map_x, map_y = mesh.inverse_maps((900, 700))
+    canvas = np.round(apply_homography(H_TRUE, pts)).astype(int)
+    canvas = canvas[(canvas >= 0).all(axis=1) & (canvas < [900, 700]).all(axis=1)]
+    assert len(canvas) > 400
+    back = np.stack([map_x[canvas[:, 1], canvas[:, 0]], map_y[canvas[:, 1], canvas[:, 0]]], 1)
+    expected = apply_homography(np.linalg.inv(H_TRUE), canvas.astype(float))
+    assert np.abs(back - expected).max() < 0.02
+
+
+def test_mesh_jacobian_matches_finite_differences():
+    mesh = MeshWarp.from_function((640, 480), 8, lambda p: apply_homography(H_TRUE, p))
+    p = np.array([[203.0, 117.0]])
+    jac = mesh.jacobians(p)[0]
+    eps = 1e-3
+    dx = (mesh.map_points(p + [eps, 0]) - mesh.map_points(p - [eps, 0]))[0] / (2 * eps)
+    dy = (mesh.map_points(p + [0, eps]) - mesh.map_points(p - [0, eps]))[0] / (2 * eps)
+    assert np.allclose(jac, np.stack([dx, dy], axis=1), atol=1e-6)
