@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from .densify import FlowDensifier
+from .densify import FlowDensifier, PrewarpMatcher
 from .dlt import fit_homography
 from .errors import AlignmentError
 from .features import Matches, SiftMatcher
@@ -36,18 +36,32 @@ class Aligner:
     inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
     warp: IntegratedWarp = field(default_factory=IntegratedWarp)
     densifier: FlowDensifier | None = field(default_factory=FlowDensifier)
-    refinements: int = 2
-    dense_sigma: float = 8.0
+    rematcher: PrewarpMatcher | None = None
+    rematch_rounds: int = 1
+    refinements: int = 4
+    dense_sigma: float = 12.0
+    outlier_px: float = 3.0
+
+    def __post_init__(self):
+        if self.rematcher is None:
+            self.rematcher = PrewarpMatcher(self.matcher)
 
     def match(self, ff, df, ff_valid, df_valid) -> tuple[Matches, InlierSelection]:
         """Stages 1-2: putative matches and the multi-homography inliers among them."""
-        matches = self.matcher.match(ff, df, ff_valid, df_valid)
+        ff_features = self.matcher.detect(ff, ff_valid)
+        return self._select(self._match(ff_features, df, df_valid))
+
+    def _match(self, ff_features, df, df_valid) -> Matches:
+        matches = self.matcher.match_descriptors(*ff_features, *self.matcher.detect(df, df_valid))
         if len(matches) < MIN_MATCHES:
             raise AlignmentError(
                 f"only {len(matches)} feature matches between FF and DF (need {MIN_MATCHES}): "
                 "the images share too little texture or do not overlap; point the cameras so "
                 "that the floor ahead is seen by both, and light the scene"
             )
+        return matches
+
+    def _select(self, matches: Matches) -> tuple[Matches, InlierSelection]:
         selection = self.inliers.select(matches.df, matches.ff)
         if selection.mask.sum() < MIN_INLIERS:
             raise AlignmentError(
@@ -65,21 +79,32 @@ class Aligner:
         ff_size = (ff.shape[1], ff.shape[0])
         df_size = (df.shape[1], df.shape[0])
 
-        matches, selection = self.match(ff, df, ff_valid, df_valid)
+        ff_features = self.matcher.detect(ff, ff_valid)
+        matches, selection = self._select(self._match(ff_features, df, df_valid))
         inl = matches.subset(selection.mask)
         Hg = fit_homography(inl.df, inl.ff)
+        ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
+        for _ in range(self.rematch_rounds if self.rematcher else 0):
+            extra = self.rematcher.matches(ff, df, df_mesh, ff_valid, df_valid, ff_features)
+            matches, selection = self._select(matches.concat(extra))
+            inl = matches.subset(selection.mask)
+            ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
         ff_pts, df_pts = inl.ff, inl.df
-        ff_mesh, df_mesh = self.warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
         dense = 0
         warp = self.warp
         for _ in range(self.refinements if self.densifier else 0):
             add_ff, add_df = self.densifier.correspondences(ff, df, df_mesh, ff_valid, df_valid)
             if len(add_ff) == 0:
                 break
-            dense = len(add_ff)
             ff_pts = np.concatenate([inl.ff, add_ff])
             df_pts = np.concatenate([inl.df, add_df])
             warp = replace(self.warp, sigma=self.dense_sigma)
+            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
+            # Robust refit: flow vectors the fitted warp cannot explain are outliers.
+            gap = np.linalg.norm(df_mesh.map_points(df_pts) - ff_pts, axis=1)
+            fits = np.nan_to_num(gap, nan=np.inf) < self.outlier_px
+            ff_pts, df_pts = ff_pts[fits], df_pts[fits]
+            dense = int(fits[len(inl) :].sum())
             ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
 
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)

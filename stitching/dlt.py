@@ -121,7 +121,7 @@ def moving_dlt(
     sigma: float,
     gamma: float,
     centres_in: str = "src",
-    chunk: int = 2048,
+    chunk: int = 256,
 ) -> np.ndarray:
     """Local homographies by Moving DLT (eqs. 6-7), one per row of ``centres``.
 
@@ -137,12 +137,26 @@ def moving_dlt(
     a = dlt_rows(_transform(t_src, src), _transform(t_dst, dst))
     blocks = np.einsum("nki,nkj->nij", a, a).reshape(len(src), 81)
     anchors = src if centres_in == "src" else dst
+    # sum_i max(e_i, gamma)^2 K_i = gamma^2 sum_i K_i + sum_i (e_i^2 - gamma^2)_+ K_i, and the
+    # second sum only has terms within `reach` of the centre: centres are processed in
+    # spatially sorted chunks against the anchors near each chunk only. Exact, not truncated
+    # (beyond `reach` the weight is gamma; with gamma = 0 the cut-off is where e^2 < 1e-30).
+    floor = gamma**2
+    base = floor * blocks.sum(axis=0)
+    reach = sigma * np.sqrt(-np.log(max(gamma, 1e-15)))
+    order = np.lexsort((centres[:, 0], centres[:, 1]))
     out = np.empty((len(centres), 3, 3))
     for start in range(0, len(centres), chunk):
-        c = centres[start : start + chunk]
-        d2 = (c[:, 0:1] - anchors[None, :, 0]) ** 2 + (c[:, 1:2] - anchors[None, :, 1]) ** 2
-        w = np.maximum(np.exp(-d2 / sigma**2), gamma)
-        normal = (w**2 @ blocks).reshape(-1, 9, 9)
-        _, vecs = np.linalg.eigh(normal)
-        out[start : start + chunk] = _finish(vecs[:, :, 0], t_src, t_dst)
+        idx = order[start : start + chunk]
+        c = centres[idx]
+        lo, hi = c.min(axis=0) - reach, c.max(axis=0) + reach
+        near = np.flatnonzero(((anchors >= lo) & (anchors <= hi)).all(axis=1))
+        normal = np.broadcast_to(base, (len(c), 81)).copy()
+        if len(near):
+            p = anchors[near]
+            d2 = (c[:, 0:1] - p[None, :, 0]) ** 2 + (c[:, 1:2] - p[None, :, 1]) ** 2
+            extra = np.maximum(np.exp(-2.0 * d2 / sigma**2) - floor, 0.0)
+            normal += extra @ blocks[near]
+        _, vecs = np.linalg.eigh(normal.reshape(-1, 9, 9))
+        out[idx] = _finish(vecs[:, :, 0], t_src, t_dst)
     return out

@@ -26,6 +26,13 @@ class Matches:
     def subset(self, keep: np.ndarray) -> Matches:
         return Matches(self.ff[keep], self.df[keep], self.score[keep])
 
+    def concat(self, other: Matches) -> Matches:
+        return Matches(
+            np.concatenate([self.ff, other.ff]),
+            np.concatenate([self.df, other.df]),
+            np.concatenate([self.score, other.score]),
+        )
+
 
 class SiftMatcher:
     """SIFT keypoints (OpenCV main module), Lowe's ratio test and a mutual-nearest check.
@@ -54,22 +61,42 @@ class SiftMatcher:
     ) -> Matches:
         ff_pts, ff_desc = self.detect(ff, ff_mask)
         df_pts, df_desc = self.detect(df, df_mask)
+        return self.match_descriptors(ff_pts, ff_desc, df_pts, df_desc)
+
+    def match_descriptors(
+        self,
+        ff_pts: np.ndarray,
+        ff_desc: np.ndarray,
+        df_pts: np.ndarray,
+        df_desc: np.ndarray,
+        radius: float | None = None,
+    ) -> Matches:
+        """Ratio test and mutual check; with ``radius``, only pairs at most that many pixels
+        apart compete (guided matching, for DF points already warped into FF's frame)."""
         if len(ff_pts) < 2 or len(df_pts) < 2:
             return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-        d2 = (
-            (ff_desc**2).sum(1)[:, None]
-            + (df_desc**2).sum(1)[None, :]
-            - 2.0 * (ff_desc @ df_desc.T)
-        )
+        # Squared distances ||a||^2 + ||b||^2 - 2 a.b, built in place (the matrix is large).
+        d2 = ff_desc @ df_desc.T
+        d2 *= -2.0
+        d2 += (df_desc**2).sum(1)[None, :]
+        d2 += (ff_desc**2).sum(1)[:, None]
         np.maximum(d2, 0.0, out=d2)
-        best_two = np.argpartition(d2, 1, axis=1)[:, :2]
+        if radius is not None:
+            a, b = ff_pts.astype(np.float32), df_pts.astype(np.float32)
+            gap2 = (a[:, None, 0] - b[None, :, 0]) ** 2
+            gap2 += (a[:, None, 1] - b[None, :, 1]) ** 2
+            d2[gap2 > radius**2] = np.inf
         rows = np.arange(len(ff_pts))
-        first = d2[rows, best_two[:, 0]]
-        second = d2[rows, best_two[:, 1]]
-        swap = second < first
-        nearest = np.where(swap, best_two[:, 1], best_two[:, 0])
-        first, second = np.minimum(first, second), np.maximum(first, second)
-        ratio = np.sqrt(first / np.maximum(second, 1e-12))
-        mutual = np.argmin(d2, axis=0)[nearest] == rows
-        keep = mutual & (ratio < self.ratio)
+        # Row and column minima are contiguous reductions; argmin along columns is not.
+        nearest = np.argmin(d2, axis=1)
+        first = d2[rows, nearest]
+        column_min = d2.min(axis=0)
+        d2[rows, nearest] = np.inf
+        second = d2.min(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.sqrt(first / np.maximum(second, 1e-12))
+        ratio[~np.isfinite(first)] = np.inf
+        ratio[np.isfinite(first) & ~np.isfinite(second)] = 0.0
+        mutual = first <= column_min[nearest]
+        keep = mutual & (ratio < self.ratio) & np.isfinite(first)
         return Matches(ff_pts[keep], df_pts[nearest[keep]], ratio[keep])

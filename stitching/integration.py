@@ -72,9 +72,10 @@ class IntegratedWarp:
     gamma: float = 0.01
     step: float = 8.0
     far: str = "similarity"
-    weight: str = "distance"
+    weight: str = "extend"
     transition: float = 80.0
     overlap_reach: float = 24.0
+    support: float = 16.0
 
     def build(
         self,
@@ -88,15 +89,69 @@ class IntegratedWarp:
         """(ff_mesh, df_mesh), both mapping their image into FF pixel coordinates."""
         grid = MeshWarp.grid(df_size, self.step)
         centres = grid.reshape(-1, 2)
+        if self.weight == "extend":
+            positions = self._extended(df_pts, ff_pts, grid, ff_size, df_valid)
+            ff_mesh = MeshWarp(tuple(ff_size), self.step, MeshWarp.grid(ff_size, self.step))
+            return ff_mesh, MeshWarp(tuple(df_size), self.step, positions)
         Hl = _normalised(moving_dlt(df_pts, ff_pts, centres, self.sigma, self.gamma))
         far_model = Hg if self.far == "global" else fit_similarity(df_pts, ff_pts)
         w = self._weights(centres, grid.shape[:2], Hl, Hg, df_pts, ff_size, df_valid)
         H = w[:, None, None] * Hl + (1.0 - w[:, None, None]) * _normalised(far_model)
-        df_mesh = MeshWarp(
-            tuple(df_size), self.step, apply_homography(H, centres).reshape(grid.shape)
-        )
+        # Beyond the vanishing line of a local homography the blend has no finite image:
+        # there the far-field model alone places the vertex.
+        positions = apply_homography(H, centres)
+        lost = ~np.isfinite(positions).all(axis=1)
+        positions[lost] = apply_homography(_normalised(far_model), centres[lost])
+        df_mesh = MeshWarp(tuple(df_size), self.step, positions.reshape(grid.shape))
         ff_mesh = self._reference_mesh(df_pts, ff_pts, Hg, far_model, ff_size, df_pts)
         return ff_mesh, df_mesh
+
+    def _extended(self, df_pts, ff_pts, grid, ff_size, df_valid) -> np.ndarray:
+        """DF vertex positions: Moving DLT where correspondences are, a smooth extension of its
+        displacement from the similarity S over the rest of the overlap, and S far from it.
+
+        With D(p) = Hl(p) p - S p on the vertices that have correspondences within
+        ``support`` px, D is extended to every vertex by multi-scale normalised Gaussian
+        convolution (bounded and smooth, unlike a local homography extrapolated past its
+        data), and the position is S p + r(p) D(p), where r = 1 on the overlap and falls
+        smoothly to 0 over ``transition`` DF px outside it (the eq. 8 weight w, measured as a
+        distance from the overlap instead of along one axis).
+        """
+        shape = grid.shape[:2]
+        centres = grid.reshape(-1, 2)
+        h, w = df_valid.shape
+        seeds = np.ones((h, w), np.uint8)
+        pts = np.clip(np.round(df_pts).astype(int), 0, [w - 1, h - 1])
+        seeds[pts[:, 1], pts[:, 0]] = 0
+        to_data = cv2.distanceTransform(seeds, cv2.DIST_L2, 3)
+        xi = np.clip(np.round(centres[:, 0]).astype(int), 0, w - 1)
+        yi = np.clip(np.round(centres[:, 1]).astype(int), 0, h - 1)
+        supported = np.flatnonzero(to_data[yi, xi] <= self.support)
+        Hl = moving_dlt(df_pts, ff_pts, centres[supported], self.sigma, self.gamma)
+        local = apply_homography(Hl, centres[supported])
+        finite = np.isfinite(local).all(axis=1)
+        supported, local = supported[finite], local[finite]
+        S = fit_similarity(centres[supported], local)
+        similar = apply_homography(S, centres)
+        known = np.zeros(len(centres), bool)
+        known[supported] = True
+        D = np.zeros((len(centres), 2))
+        D[supported] = local - similar[supported]
+        D = np.where(known[:, None], D, _extend(D, known, shape))
+        extended = similar + D
+        fw, fh = ff_size
+        lands = (
+            (extended[:, 0] >= -0.5)
+            & (extended[:, 0] <= fw - 0.5)
+            & (extended[:, 1] >= -0.5)
+            & (extended[:, 1] <= fh - 0.5)
+        )
+        grown = cv2.dilate(df_valid.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8) > 0
+        overlap = (lands & grown[yi, xi]) | known
+        outside = (~overlap).reshape(shape).astype(np.uint8)
+        dist = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * self.step
+        ramp = 1.0 - smoothstep(dist.reshape(-1) / self.transition)
+        return (similar + ramp[:, None] * D).reshape(grid.shape)
 
     def _weights(self, centres, shape, Hl, Hg, df_pts, ff_size, df_valid) -> np.ndarray:
         if self.weight == "none":
@@ -124,6 +179,26 @@ class IntegratedWarp:
         return MeshWarp(tuple(ff_size), self.step, moved.reshape(grid.shape))
 
 
+def _extend(values: np.ndarray, known: np.ndarray, shape, scales=(1, 2, 4, 8, 16)) -> np.ndarray:
+    """Normalised convolution of (N, 2) vertex ``values`` known at ``known`` over the grid.
+
+    A sum of Gaussians (sigma = ``scales`` vertices, weighted 1/sigma^2 so that near data the
+    finest scale dominates) divided by the same sum of the mask: smooth, bounded, and defined
+    far from any data.
+    """
+    mask = known.reshape(shape).astype(np.float64)
+    v = (values * known[:, None]).reshape(shape + (2,))
+    num = np.zeros(shape + (2,))
+    den = np.zeros(shape)
+    for s in scales:
+        k = int(4 * s) | 1
+        weight = 1.0 / s**2
+        num += weight * cv2.GaussianBlur(v, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+        den += weight * cv2.GaussianBlur(mask, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+    out = num / np.maximum(den, 1e-300)[..., None]
+    return out.reshape(-1, 2)
+
+
 def _u_axis_weight(points: np.ndarray, Hg: np.ndarray) -> np.ndarray:
     """Eq. 9: w = (u - u_m) / (u_M - u_m) with u along theta = atan2(h8, h7)."""
     theta = np.arctan2(Hg[2, 1], Hg[2, 0])
@@ -149,4 +224,7 @@ def _overlap_vertices(centres, Hl, df_pts, ff_size, reach, df_valid) -> np.ndarr
     pts = np.clip(np.round(df_pts).astype(int), 0, [ww - 1, hh - 1])
     mask[pts[:, 1], pts[:, 0]] = 1
     near = cv2.distanceTransform(1 - mask, cv2.DIST_L2, 3) <= reach
-    return lands & df_valid[yi, xi] & near[yi, xi]
+    # A vertex belongs to the overlap when its cell touches valid DF pixels: the cells on the
+    # fisheye's rim hold the most compressed (and most distant) part of the overlap.
+    grown = cv2.dilate(df_valid.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8) > 0
+    return lands & grown[yi, xi] & near[yi, xi]
