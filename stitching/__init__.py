@@ -8,5 +8,6 @@ once, then stitch every frame pair into one FDF frame. numpy + OpenCV only.
 from .align import Aligner, align
 from .errors import AlignmentError, FrameSizeError
 from .model import AlignmentModel
+from .stitcher import Stitcher
 
-__all__ = ["Aligner", "AlignmentError", "AlignmentModel", "FrameSizeError", "align"]
+__all__ = ["Aligner", "AlignmentError", "AlignmentModel", "FrameSizeError", "Stitcher", "align"]

@@ -1,0 +1,239 @@
+"""``telestitch bench stitch``: per-frame speed of the Stitcher and the seam's temporal jitter.
+
+For each rig and input size (640x480 rendered; 1280x720 by upscaling the rendered views --
+the alignment is re-estimated on the upscaled pair): the median ms per ``Stitcher.stitch``
+call on one core (``cv2.setNumThreads(1)``), fps, the median of one full-canvas ``cv2.remap``
+of the DF image measured interleaved with the stitch calls (same run, same load), their
+ratio, each stage's share of the stitch time, and the seam jitter (DESIGN.md: pixels whose
+seam label flips between consecutive frames, per canvas column, mean over frames) on the
+noisy moving-obstacle sequence with and without the temporal term (eq. 14).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .. import quality
+from ..align import align
+from ..errors import AlignmentError
+from ..stitcher import STAGES, Stitcher
+
+#: Acceptance bounds of issue 3.
+BOUNDS = {"ms_640": 6.0, "ratio": 2.5, "ms_1280": 20.0, "jitter": 1.0, "jitter_ratio": 1 / 3}
+PAPER_FPS = 15.0  # the paper, 640x480, i5-2410M laptop
+SIZES = ((640, 480), (1280, 720))
+DEFAULT_RIG = "pano_level"
+
+
+@dataclass
+class Row:
+    rig: str
+    size: tuple[int, int]
+    canvas: tuple[int, int] = (0, 0)
+    ms: float = float("nan")
+    cpu_ms: float = float("nan")  # thread CPU time per call (less sensitive to other load)
+    remap_ms: float = float("nan")
+    runs_ms: list = field(default_factory=list)  # the median of every repeat
+    shares: dict = field(default_factory=dict)
+    jitter_t: float = float("nan")
+    jitter_free: float = float("nan")
+    error: str = ""
+
+    @property
+    def fps(self) -> float:
+        return 1e3 / self.ms if self.ms > 0 else float("nan")
+
+    @property
+    def ratio(self) -> float:
+        return self.ms / self.remap_ms
+
+    def passes(self) -> bool:
+        if self.error:
+            return False
+        ok_speed = (
+            self.ms <= BOUNDS["ms_640"] and self.ratio <= BOUNDS["ratio"]
+            if self.size == (640, 480)
+            else self.ms <= BOUNDS["ms_1280"]
+        )
+        ok_jitter = (
+            self.jitter_t <= BOUNDS["jitter"]
+            and self.jitter_t <= BOUNDS["jitter_ratio"] * self.jitter_free
+        )
+        return ok_speed and ok_jitter
+
+
+def obstacle_frames(rig, n_frames: int, noise_sigma: float, seed: int):
+    """The noisy moving-obstacle sequence of ``stitching.scenes`` as a list of (ff, df)."""
+    from .. import scenes
+
+    seq = getattr(scenes, "moving_obstacle_sequence", None)
+    if seq is not None:
+        return list(seq(rig, n_frames=n_frames, noise_sigma=noise_sigma, seed=seed))
+    # Until the scenes package has it: a person-sized box crossing the floor ahead.
+    renderer = scenes.Renderer(rig)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n_frames):
+        y = -1.2 + 2.4 * i / max(1, n_frames - 1)
+        box = scenes.Box((1.0, y), (0.4, 0.4, 1.7))
+        frames.append(renderer.render(obstacles=[box], noise_sigma=noise_sigma, rng=rng))
+    return frames
+
+
+def _resize(pair, size):
+    if pair[0].shape[1::-1] == tuple(size):
+        return pair
+    return tuple(cv2.resize(im, size, interpolation=cv2.INTER_LINEAR) for im in pair)
+
+
+def measure(
+    rig_name: str, size, frames, clean, calls: int, temporal_weight: float, repeat: int = 1
+) -> Row:
+    """One row: speed (best of ``repeat`` runs of ``calls`` interleaved stitch + remap calls,
+    each run's median) and jitter, for ``rig_name`` at input ``size``."""
+    row = Row(rig_name, tuple(size))
+    ff0, df0 = _resize(clean, size)
+    try:
+        model = align(ff0, df0)
+    except AlignmentError as exc:
+        row.error = f"alignment failed: {exc}"
+        return row
+    row.canvas = tuple(model.canvas_size)
+    seq = [_resize(f, size) for f in frames]
+    st = Stitcher(model, temporal_weight=temporal_weight)
+    mx, my = model.float_maps("df")
+    m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    canvas = np.empty((row.canvas[1], row.canvas[0], 3), np.uint8)
+    for ff, df in seq[:5]:  # warm-up
+        st.stitch(ff, df)
+        cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
+    clock, cpu = time.perf_counter, time.thread_time
+    best = None
+    for _ in range(repeat):
+        t_stitch, t_cpu, t_remap = [], [], []
+        stages = dict.fromkeys(STAGES, 0.0)
+        for k in range(calls):
+            ff, df = seq[k % len(seq)]
+            c0 = cpu()
+            t0 = clock()
+            st.stitch(ff, df)
+            t1 = clock()
+            c1 = cpu()
+            cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
+            t2 = clock()
+            t_stitch.append(t1 - t0)
+            t_cpu.append(c1 - c0)
+            t_remap.append(t2 - t1)
+            for s in STAGES:
+                stages[s] += st.timings[s]
+        run = (float(np.median(t_stitch)), float(np.median(t_cpu)), float(np.median(t_remap)),
+               stages)
+        row.runs_ms.append(1e3 * run[0])
+        if best is None or run[0] < best[0]:
+            best = run
+    row.ms, row.cpu_ms, row.remap_ms = (1e3 * v for v in best[:3])
+    total = sum(best[3].values())
+    row.shares = {s: best[3][s] / total for s in STAGES}
+    for temporal in (True, False):
+        s2 = Stitcher(model, temporal=temporal, temporal_weight=temporal_weight)
+        masks = []
+        for ff, df in seq:
+            s2.stitch(ff, df)
+            masks.append(s2.seam_mask)
+        j = quality.seam_jitter(masks)
+        if temporal:
+            row.jitter_t = j
+        else:
+            row.jitter_free = j
+    return row
+
+
+def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tuple) -> None:
+    print(
+        f"telestitch bench stitch: one core (cv2.setNumThreads(1)); ms = best of {repeat} "
+        f"run(s) of the median of {calls} stitch calls, remap = one full-canvas cv2.remap "
+        f"interleaved in the same run; jitter over {frames} noisy moving-obstacle frames; "
+        f"load average {load[0]:.2f} before, {os.getloadavg()[0]:.2f} after, "
+        f"{os.cpu_count()} cores"
+    )
+    head = (
+        f"{'rig':18s} {'input':>9s} {'canvas':>9s} {'ms':>6s} {'cpu ms':>6s} {'fps':>6s} "
+        f"{'remap':>6s} "
+        f"{'ratio':>5s}  " + " ".join(f"{s[:7]:>7s}" for s in STAGES)
+        + f"  {'jit(t)':>6s} {'jit(0)':>6s} {'t/0':>5s}  ok"
+    )
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        size = f"{r.size[0]}x{r.size[1]}"
+        if r.error:
+            print(f"{r.rig:18s} {size:>9s}  {r.error}")
+            continue
+        canvas = f"{r.canvas[0]}x{r.canvas[1]}"
+        shares = " ".join(f"{100 * r.shares[s]:6.1f}%" for s in STAGES)
+        jr = r.jitter_t / r.jitter_free if r.jitter_free > 0 else float("nan")
+        print(
+            f"{r.rig:18s} {size:>9s} {canvas:>9s} {r.ms:6.2f} {r.cpu_ms:6.2f} {r.fps:6.1f} "
+            f"{r.remap_ms:6.2f} "
+            f"{r.ratio:5.2f}  {shares}  {r.jitter_t:6.3f} {r.jitter_free:6.3f} {jr:5.2f}  "
+            f"{'yes' if r.passes() else 'NO'}"
+        )
+    if repeat > 1:
+        for r in rows:
+            if r.runs_ms:
+                runs = ", ".join(f"{v:.2f}" for v in r.runs_ms)
+                print(f"  {r.rig} {r.size[0]}x{r.size[1]} run medians (ms): {runs}")
+    print(
+        f"paper: {PAPER_FPS:.0f} fps at 640x480 (i5-2410M, whole pipeline); acceptance: "
+        f"640x480 <= {BOUNDS['ms_640']:g} ms and <= {BOUNDS['ratio']:g}x remap, 1280x720 <= "
+        f"{BOUNDS['ms_1280']:g} ms, jitter <= {BOUNDS['jitter']:g} px/column and <= 1/3 of "
+        "the jitter without the temporal term"
+    )
+
+
+def main(args) -> int:
+    from ..scenes import RIGS, render_pair
+
+    cv2.setNumThreads(1)
+    names = args.rig or [DEFAULT_RIG]
+    if "all" in names:
+        names = list(RIGS)
+    unknown = [n for n in names if n not in RIGS]
+    if unknown:
+        print(f"unknown rig(s) {', '.join(unknown)}; known: {', '.join(RIGS)}")
+        return 2
+    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.size] if args.size else SIZES
+    rows = []
+    load = os.getloadavg()
+    for name in names:
+        rig = RIGS[name]
+        pair = render_pair(rig, noise_sigma=args.noise, seed=1)
+        frames = obstacle_frames(rig, args.frames, args.noise, seed=0)
+        for size in sizes:
+            rows.append(measure(name, size, frames, (pair.ff, pair.df), args.calls,
+                                args.temporal_weight, args.repeat))
+    print_table(rows, args.calls, args.frames, args.repeat, load)
+    return 0 if all(r.passes() for r in rows) else 1
+
+
+def add_command(bench_subparsers) -> None:
+    p = bench_subparsers.add_parser(
+        "stitch", help="per-frame stitch speed (one core) and seam jitter"
+    )
+    p.add_argument("--rig", action="append",
+                   help=f"rig to measure (repeatable, or 'all'; default {DEFAULT_RIG})")
+    p.add_argument("--size", action="append", help="input size WxH (repeatable; default "
+                   "640x480 and 1280x720)")
+    p.add_argument("--frames", type=int, default=60, help="frames of the obstacle sequence")
+    p.add_argument("--calls", type=int, default=200, help="timed stitch calls per run")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="timing runs per row; the best run's medians are reported (default 3)")
+    p.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels")
+    p.add_argument("--temporal-weight", type=float, default=Stitcher.DEFAULT_TEMPORAL_WEIGHT,
+                   help="eq. 14 weight per working row (default %(default)s)")
+    p.set_defaults(func=main)

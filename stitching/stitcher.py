@@ -1,0 +1,536 @@
+"""Per-frame compositing (DESIGN.md steps 8-10): one FDF frame from an FF and a DF frame.
+
+Stages, each behind one small interface and replaceable:
+exposure (:class:`~stitching.exposure.GainCompensator`: ``update(ff_samples, df_samples)``,
+``apply(image)``), seam (:class:`~stitching.seam.DPSeamFinder`: ``find(a, b) -> SeamPath`` on
+the working-resolution overlap), blend (:class:`~stitching.blend.MultiBandBlender`:
+``blend(a, b, mask, out)`` and its ``radius``).
+
+Everything that does not change per frame is prepared in ``__init__``: the layout (the
+compositor works on a canvas where FF is above DF; other layouts are transposed or flipped
+through the remap tables, and the output back), the canvas masks, the overlap and its
+working-resolution grid, the DP buffers, the pixel lists of the fixed parts. Per frame: DF is
+remapped once over its ROI into the output; FF is copied (its table is a pure translation in
+the default mode) or remapped; the seam is found on the overlap at 1/``seam_factor``
+resolution; FF is written above the band; the band -- the rows from the seam's top minus the
+blend radius to its bottom plus the radius, over the overlap's columns -- is multi-band
+blended. Outside the band the output is exactly the warped images (DF after gain).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .blend import MultiBandBlender
+from .errors import FrameSizeError
+from .exposure import GainCompensator
+from .seam import DPSeamFinder, SeamPath
+
+#: Seam working grid: the overlap is scaled down so that its width is at most this many cells
+#: (the DP's cost is one Python iteration per cell column); rows are sampled twice as finely.
+SEAM_COLUMNS = 100
+STAGES = ("exposure", "warp", "seam", "compose", "blend", "output")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """How the internal canvas (FF above DF) relates to the model's canvas."""
+
+    transpose: bool
+    flip: bool
+
+    @property
+    def identity(self) -> bool:
+        return not (self.transpose or self.flip)
+
+    def to_internal(self, a: np.ndarray) -> np.ndarray:
+        """A per-canvas-pixel array (H, W, ...) in internal orientation."""
+        if self.transpose:
+            a = np.swapaxes(a, 0, 1)
+        if self.flip:
+            a = a[::-1]
+        return np.ascontiguousarray(a)
+
+    def to_model(self, a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Internal -> model orientation (cv2 for images: ~10x faster than numpy here)."""
+        if a.dtype == np.uint8 and a.ndim == 3:
+            if self.flip and self.transpose:
+                return cv2.rotate(a, cv2.ROTATE_90_CLOCKWISE, dst=out)
+            if self.transpose:
+                return cv2.transpose(a, dst=out)
+            if self.flip:
+                return cv2.flip(a, 0, dst=out)
+        if self.flip:
+            a = a[::-1]
+        if self.transpose:
+            a = np.swapaxes(a, 0, 1)
+        a = np.ascontiguousarray(a)
+        if out is not None:
+            np.copyto(out, a)
+            return out
+        return a
+
+    def rect_to_model(self, rect, internal_height: int) -> tuple[int, int, int, int]:
+        """An internal (x0, y0, x1, y1) rectangle in model canvas coordinates."""
+        x0, y0, x1, y1 = (int(v) for v in rect)
+        if self.flip:
+            y0, y1 = internal_height - y1, internal_height - y0
+        if self.transpose:
+            x0, y0, x1, y1 = y0, x0, y1, x1
+        return x0, y0, x1, y1
+
+
+def _layout(ff_mask: np.ndarray, df_mask: np.ndarray) -> _Layout:
+    ys, xs = np.nonzero(ff_mask)
+    yd, xd = np.nonzero(df_mask)
+    dy = yd.mean() - ys.mean()
+    dx = xd.mean() - xs.mean()
+    if abs(dy) >= abs(dx):
+        return _Layout(False, dy < 0)
+    return _Layout(True, dx < 0)
+
+
+def _pow2_at_least(x: float) -> int:
+    return 1 << max(0, int(np.ceil(np.log2(max(x, 1.0)))))
+
+
+DEFAULT_TEMPORAL_WEIGHT = 0.5
+#: Multi-band levels: a ~50 px transition (blend radius 49 px) hides gain residue and small
+#: misalignment; 5 levels double the band's height and cost ~1.5x more at 1280x720.
+DEFAULT_BANDS = 4
+#: Blend tiling: the fixed cost of one more tile, in pixels of band area.
+TILE_OVERHEAD_PX = 5000
+
+
+class Stitcher:
+    """Stitches FF + DF frames into FDF frames with a fixed :class:`AlignmentModel`.
+
+    ``temporal`` switches eq. 14 (seam temporal propagation) on or off; ``temporal_weight``
+    is its penalty per working-grid row of distance to the previous seam. ``bands`` is the
+    number of multi-band levels (default 4). ``seam_scale`` is the seam's working resolution
+    along the seam (1/2, 1/4, ...; default: the largest keeping the overlap at most 100 cells
+    wide), rows are sampled twice as finely. ``gain_smoothing`` is the weight of each new gain
+    estimate (``exposure=False`` turns gain compensation off). ``difference_weight`` > 0 adds
+    a colour-difference term to the seam cost (not in the paper; off by default).
+    ``blender`` and ``compensator`` replace those stages.
+
+    After each :meth:`stitch`: ``seam_mask``, ``band`` (the blended rectangle; outside it the
+    frame is exactly the warped images) and ``timings`` (seconds per stage).
+    """
+
+    DEFAULT_TEMPORAL_WEIGHT = DEFAULT_TEMPORAL_WEIGHT
+
+    def __init__(
+        self,
+        model,
+        temporal: bool = True,
+        *,
+        temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT,
+        bands: int | None = None,
+        seam_scale: float | None = None,
+        gain_smoothing: float = 0.1,
+        exposure: bool = True,
+        difference_weight: float = 0.0,
+        blender: MultiBandBlender | None = None,
+        compensator: GainCompensator | None = None,
+    ):
+        self.model = model
+        self.canvas_size = tuple(model.canvas_size)
+        W, H = self.canvas_size
+        self._sizes = {n: tuple(model.image_size(n)) for n in ("ff", "df")}
+        tabs = {n: model.tables(n) for n in ("ff", "df")}
+        full = {}
+        for n, t in tabs.items():
+            m = np.zeros((H, W), bool)
+            x0, y0, x1, y1 = t.roi
+            m[y0:y1, x0:x1] = t.mask
+            full[n] = m
+        self.layout = _layout(full["ff"], full["df"])
+        L = self.layout
+        self._ffm = L.to_internal(full["ff"])
+        self._dfm = L.to_internal(full["df"])
+        Hi, Wi = self._ffm.shape
+        self._shape = (Hi, Wi)
+        self._tables = {n: self._internal_table(tabs[n], (H, W)) for n in tabs}
+        # OpenCV's remap is ~40 % slower on pixels that read outside the image (the -8 of
+        # the model's tables); those read pixel (0, 0) instead and are fixed afterwards.
+        self._tables = {
+            n: self._in_range(self._tables[n], self._ffm if n == "ff" else self._dfm)
+            for n in self._tables
+        }
+
+        # FF: a pure integer translation is copied, not remapped.
+        self._ff_offset = self._translation(self._tables["ff"], self._sizes["ff"])
+        fx0, fy0, fx1, fy1 = self._tables["ff"][0]
+        self._ff_rect = (fx0, fy0, fx1, fy1)
+        self._ff_buf = None if self._ff_offset else np.zeros((fy1 - fy0, fx1 - fx0, 3), np.uint8)
+
+        self._out = np.zeros((Hi, Wi, 3), np.uint8)
+        V = self._ffm & self._dfm
+        self._overlap = V
+        self._has_overlap = bool(V.any())
+
+        # Fixed pixel lists (internal canvas, sorted by row).
+        ff_rect_mask = np.zeros((Hi, Wi), bool)
+        ff_rect_mask[fy0:fy1, fx0:fx1] = True
+        self._fix = self._pixels(ff_rect_mask & ~self._ffm)  # in FF's rect, not FF's
+        neither = ~(self._ffm | self._dfm)
+        self._neither8 = neither.view(np.uint8)
+        self._ffm8 = self._ffm.view(np.uint8)
+        self._ff_only8 = (self._ffm & ~self._dfm).view(np.uint8)
+        dx0, dy0, dx1, dy1 = self._tables["df"][0]
+        self._df_blank8 = np.ascontiguousarray(neither[dy0:dy1, dx0:dx1]).view(np.uint8)
+        self._df_zeros = np.zeros((dy1 - dy0, dx1 - dx0, 3), np.uint8)
+        # Pixels of FF's remap buffer that show nothing (only when FF is remapped).
+        self._ff_blank8 = np.ascontiguousarray(~self._ffm[fy0:fy1, fx0:fx1]).view(np.uint8)
+
+        self.blender = blender or MultiBandBlender(bands or DEFAULT_BANDS)
+        self.compensator = (compensator or GainCompensator(gain_smoothing)) if exposure else None
+        self.temporal = bool(temporal)
+        self._seam_setup(V, seam_scale, temporal_weight if temporal else 0.0)
+        if self.seam_finder is not None:
+            self.seam_finder.difference_weight = float(difference_weight)
+        self._gain_samples(full["ff"] & full["df"])
+        self.timings: dict[str, float] = dict.fromkeys(STAGES, 0.0)
+        self._nb = np.full(Wi, Hi, np.int64)
+        self._last_seam: SeamPath | None = None
+
+    # ----------------------------------------------------------------- set-up helpers
+    def _internal_table(self, t, canvas_hw):
+        """(roi, map1, map2) of a WarpTables in internal orientation."""
+        H, W = canvas_hw
+        x0, y0, x1, y1 = t.roi
+        map1, map2 = t.map1, t.map2
+        if self.layout.transpose:
+            x0, y0, x1, y1 = y0, x0, y1, x1
+            map1 = np.swapaxes(map1, 0, 1)
+            map2 = map2.T
+            H = W
+        if self.layout.flip:
+            y0, y1 = H - y1, H - y0
+            map1 = map1[::-1]
+            map2 = map2[::-1]
+        return (x0, y0, x1, y1), np.ascontiguousarray(map1), np.ascontiguousarray(map2)
+
+    @staticmethod
+    def _in_range(table, mask_full):
+        (x0, y0, x1, y1), map1, map2 = table
+        mask = mask_full[y0:y1, x0:x1]
+        map1 = map1.copy()
+        map2 = map2.copy()
+        map1[~mask] = 0
+        map2[~mask] = 0
+        return (x0, y0, x1, y1), map1, map2
+
+    def _translation(self, table, size) -> tuple[int, int] | None:
+        """(sx, sy) when the table reads image pixel (x - x0 + sx, y - y0 + sy), else None."""
+        if not self.layout.identity:
+            return None
+        (x0, y0, x1, y1), map1, map2 = table
+        mask = self._ffm[y0:y1, x0:x1]
+        if np.any(map2[mask]):
+            return None
+        h, w = mask.shape
+        ys, xs = np.nonzero(mask)
+        sx = int(map1[ys[0], xs[0], 0]) - int(xs[0])
+        sy = int(map1[ys[0], xs[0], 1]) - int(ys[0])
+        gx = np.arange(w)[None, :] + sx
+        gy = np.arange(h)[:, None] + sy
+        same = (map1[..., 0] == gx) & (map1[..., 1] == gy)
+        iw, ih = size
+        if not same[mask].all() or sx < 0 or sy < 0 or sx + w > iw or sy + h > ih:
+            return None
+        return sx, sy
+
+    def _pixels(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ys, xs = np.nonzero(mask)  # row-major: already sorted by row
+        return ys, xs
+
+    def _seam_setup(self, V: np.ndarray, seam_scale, weight: float) -> None:
+        Hi, Wi = self._shape
+        if not self._has_overlap:
+            self.seam_factor = (1, 1)
+            self.seam_finder = None
+            return
+        rows = np.nonzero(V.any(axis=1))[0]
+        cols = np.nonzero(V.any(axis=0))[0]
+        oy0, oy1, ox0, ox1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        self._overlap_box = (int(ox0), int(oy0), int(ox1), int(oy1))
+        if seam_scale is None:
+            fx = _pow2_at_least((ox1 - ox0) / SEAM_COLUMNS)
+        else:
+            if not 0 < seam_scale <= 1:
+                raise ValueError(f"seam_scale must be in (0, 1], got {seam_scale}")
+            fx = _pow2_at_least(1.0 / seam_scale)
+        fy = max(1, fx // 2)
+        self.seam_factor = (fx, fy)
+        hs = -(-(oy1 - oy0) // fy)
+        ws = -(-(ox1 - ox0) // fx)
+        self._seam_box = (int(ox0), int(oy0), int(ox0 + ws * fx), int(oy0 + hs * fy))
+        self._gray = {n: np.zeros((hs * fy, ws * fx), np.uint8) for n in ("ff", "df")}
+        Vbox = np.zeros((hs * fy, ws * fx), np.float32)
+        ih = min(oy0 + hs * fy, Hi) - oy0
+        iw = min(ox0 + ws * fx, Wi) - ox0
+        Vbox[:ih, :iw] = V[oy0 : oy0 + ih, ox0 : ox0 + iw]
+        allowed = cv2.resize(Vbox, (ws, hs), interpolation=cv2.INTER_AREA) > 0.999
+        self.seam_finder = DPSeamFinder(allowed, weight)
+        # Blend box columns are fixed: the overlap's columns, starting on the pyramid grid.
+        # (No margin beyond the overlap's ends: there d = 0 and the hard composite is right.)
+        A = self.blender.align
+        self._box_cols = (int(ox0) // A * A, int(ox1))
+        # Canvas x of the left and right edge of every working column, for the seam polyline.
+        i = np.arange(ws)
+        self._seam_x = np.stack([ox0 + i * fx, ox0 + (i + 1) * fx - 1], axis=1).ravel()
+        self._cols = np.arange(Wi)
+        bw = self._box_cols[1] - self._box_cols[0]
+        self._tile_widths = [w for w in (512, 384, 256, 192, 128) if w < bw]
+        self._zeros = np.zeros((Hi, bw, 3), np.uint8)
+        self._d = np.zeros((Hi, bw, 3), np.float32)  # FF - DF on the overlap, 0 elsewhere
+        self._overlap8 = V.view(np.uint8)
+        self._mask = np.zeros((Hi, bw), bool)  # the band's "above the seam" mask
+        self._rows = np.arange(Hi)[:, None]
+
+    def _gain_samples(self, V_model: np.ndarray) -> None:
+        """Source pixels of both images at up to ~2000 points inside the overlap."""
+        self._samples = None
+        if self.compensator is None or not V_model.any():
+            return
+        inner = cv2.erode(V_model.view(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        if not inner.any():
+            inner = V_model
+        step = max(1, int(np.sqrt(np.count_nonzero(inner) / 2000)))
+        grid = np.zeros_like(inner)
+        grid[::step, ::step] = True
+        ys, xs = np.nonzero(inner & grid)
+        pts = {}
+        for n in ("ff", "df"):
+            mx, my = self.model.float_maps(n)
+            px = np.rint(mx[ys, xs]).astype(np.int64)
+            py = np.rint(my[ys, xs]).astype(np.int64)
+            w, h = self._sizes[n]
+            pts[n] = (px, py, (px >= 0) & (py >= 0) & (px < w) & (py < h))
+        ok = pts["ff"][2] & pts["df"][2]
+        if np.count_nonzero(ok) < 32:
+            return
+        self._samples = {
+            n: (pts[n][1][ok] * self._sizes[n][0] + pts[n][0][ok]) for n in ("ff", "df")
+        }
+
+    # ----------------------------------------------------------------- per frame
+    def _check(self, image, name: str) -> np.ndarray:
+        w, h = self._sizes[name]
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
+            shape = getattr(image, "shape", None)
+            raise FrameSizeError(
+                f"{name.upper()} frame must be an (height, width, 3) BGR uint8 array, got "
+                f"{type(image).__name__} of shape {shape}"
+            )
+        if image.shape[:2] != (h, w):
+            raise FrameSizeError(
+                f"{name.upper()} frame is {image.shape[1]}x{image.shape[0]} but the alignment "
+                f"model was made for {w}x{h}: resize the frames to {w}x{h} or realign"
+            )
+        if image.dtype != np.uint8:
+            raise FrameSizeError(f"{name.upper()} frame has dtype {image.dtype}, expected uint8")
+        return image if image.flags.c_contiguous else np.ascontiguousarray(image)
+
+    def reset(self) -> None:
+        """Forget the previous seam and the gain history (e.g. after a cut in the video)."""
+        if self.seam_finder is not None:
+            self.seam_finder.reset()
+        if self.compensator is not None:
+            self.compensator.reset()
+
+    def stitch(self, ff: np.ndarray, df: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The (height, width, 3) uint8 FDF frame of one FF and one DF frame (BGR uint8).
+
+        Raises :class:`FrameSizeError` if a frame does not have the size of the model's image.
+        ``out`` (a (height, width, 3) uint8 array) receives the frame instead of a new array.
+        """
+        ff = self._check(ff, "ff")
+        df = self._check(df, "df")
+        clock = time.perf_counter
+        t0 = clock()
+        buf = self._out
+        if self.compensator is not None and self._samples is not None:
+            self.compensator.update(
+                ff.reshape(-1, 3)[self._samples["ff"]], df.reshape(-1, 3)[self._samples["df"]]
+            )
+            df = self.compensator.apply(df)
+        t1 = clock()
+        (dx0, dy0, dx1, dy1), dm1, dm2 = self._tables["df"]
+        Od = buf[dy0:dy1, dx0:dx1]
+        cv2.remap(df, dm1, dm2, cv2.INTER_LINEAR, dst=Od, borderMode=cv2.BORDER_CONSTANT)
+        cv2.copyTo(self._df_zeros, self._df_blank8, Od)
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        if self._ff_offset is not None:
+            sx, sy = self._ff_offset
+            F = ff[sy : sy + fy1 - fy0, sx : sx + fx1 - fx0]
+        else:
+            _, fm1, fm2 = self._tables["ff"]
+            F = cv2.remap(ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf,
+                          borderMode=cv2.BORDER_CONSTANT)
+            cv2.copyTo(np.zeros_like(F), self._ff_blank8, F)
+        t2 = clock()
+        nb = self._find_seam(F, buf)
+        t3 = clock()
+        Hi, Wi = self._shape
+        if self._has_overlap:
+            R, A = self.blender.radius, self.blender.align
+            c0, c1 = self._box_cols
+            seg = nb[c0:c1]
+            by0 = max(0, (int(seg.min()) - R) // A * A)
+            by1 = min(Hi, int(seg.max()) + R)
+        else:
+            by0 = by1 = Hi
+        self._compose_ff(F, buf, by0)
+        t4 = clock()
+        if by1 > by0:
+            self._blend_box(F, buf, nb, by0, by1)
+        c0, c1 = self._box_cols if self._has_overlap else (0, 0)
+        #: The last frame's blended band (x0, y0, x1, y1) on the model's canvas; outside it the
+        #: frame is exactly the warped images (FF above the seam, DF below, after gain).
+        self.band = self.layout.rect_to_model((c0, by0, c1, by1), Hi)
+        t5 = clock()
+        if self.layout.identity:
+            if out is None:
+                out = buf.copy()
+            else:
+                np.copyto(out, buf)
+        else:
+            out = self.layout.to_model(buf, out)
+        t6 = clock()
+        for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6),
+                           strict=True):
+            self.timings[k] = b - a
+        return out
+
+    def _find_seam(self, F: np.ndarray, buf: np.ndarray) -> np.ndarray:
+        """Per internal canvas column, the first row that does not take FF (in the overlap)."""
+        Hi, Wi = self._shape
+        if self.seam_finder is None:
+            self._nb = np.full(Wi, Hi, np.int64)
+            return self._nb
+        x0, y0, x1, y1 = self._seam_box
+        fy = self.seam_factor[1]
+        gf, gd = self._gray["ff"], self._gray["df"]
+        # FF part of the box (within FF's rect) and DF part (within the canvas).
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        ax0, ay0, ax1, ay1 = max(x0, fx0), max(y0, fy0), min(x1, fx1), min(y1, fy1)
+        cv2.cvtColor(F[ay0 - fy0 : ay1 - fy0, ax0 - fx0 : ax1 - fx0], cv2.COLOR_BGR2GRAY,
+                     dst=gf[ay0 - y0 : ay1 - y0, ax0 - x0 : ax1 - x0])
+        bx1, by1 = min(x1, Wi), min(y1, Hi)
+        cv2.cvtColor(buf[y0:by1, x0:bx1], cv2.COLOR_BGR2GRAY, dst=gd[: by1 - y0, : bx1 - x0])
+        hs, ws = self.seam_finder.shape
+        a = cv2.resize(gf, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float32)
+        b = cv2.resize(gd, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float32)
+        path = self.seam_finder.find(a, b)
+        self._last_seam = path
+        # Boundary: rows above the middle of the seam's working cell take FF. In each working
+        # column the boundary goes from the entry row (left edge) to the exit row (right edge).
+        ys = np.stack([path.entry, path.exit], axis=1).ravel() * fy + (y0 + fy / 2)
+        self._nb = np.ceil(np.interp(self._cols, self._seam_x, ys)).astype(np.int64)
+        return self._nb
+
+    def _compose_ff(self, F: np.ndarray, buf: np.ndarray, by0: int) -> None:
+        """FF above the band (whole rows of its rect, except the few pixels of the rect that
+        FF does not show) and the FF-only pixels from the band down. ``F`` is FF over its rect.
+        """
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        top = min(max(by0, fy0), fy1)
+        if top > fy0:
+            fys, fxs = self._fix
+            n = int(np.searchsorted(fys, top))
+            keep = buf[fys[:n], fxs[:n]]
+            buf[fy0:top, fx0:fx1] = F[: top - fy0]
+            buf[fys[:n], fxs[:n]] = keep
+        if fy1 > top:
+            cv2.copyTo(F[top - fy0 :], self._ff_only8[top:fy1, fx0:fx1], buf[top:fy1, fx0:fx1])
+
+    def _blend_box(self, F: np.ndarray, buf: np.ndarray, nb: np.ndarray, by0: int, by1: int):
+        """Multi-band blend of the band rows [by0, by1) over the overlap's columns, in buf."""
+        c0, c1 = self._box_cols
+        box = buf[by0:by1, c0:c1]
+        d = self._d[by0:by1]
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        ax0, ay0, ax1, ay1 = max(c0, fx0), max(by0, fy0), min(c1, fx1), min(by1, fy1)
+        mask = np.less(self._rows[by0:by1], nb[None, c0:c1], out=self._mask[by0:by1])
+        if ax1 > ax0 and ay1 > ay0:
+            Fs = F[ay0 - fy0 : ay1 - fy0, ax0 - fx0 : ax1 - fx0]
+            Os = buf[ay0:ay1, ax0:ax1]
+            ds = d[ay0 - by0 : ay1 - by0, ax0 - c0 : ax1 - c0]
+            # d = FF - DF on the overlap (buf still holds DF there); 0 elsewhere (never written).
+            cv2.subtract(Fs, Os, dst=ds, mask=self._overlap8[ay0:ay1, ax0:ax1], dtype=cv2.CV_32F)
+            # The hard composite: FF above the seam, except the few pixels of FF's rect that
+            # FF does not show (kept as they are).
+            fys, fxs = self._fix
+            i0, i1 = np.searchsorted(fys, (ay0, ay1))
+            fys, fxs = fys[i0:i1], fxs[i0:i1]
+            inside = (fxs >= ax0) & (fxs < ax1)
+            fys, fxs = fys[inside], fxs[inside]
+            keep = buf[fys, fxs]
+            take = mask[ay0 - by0 : ay1 - by0, ax0 - c0 : ax1 - c0]
+            cv2.copyTo(Fs, take.view(np.uint8), Os)
+            buf[fys, fxs] = keep
+        for t0, t1, e0, e1, r0, r1 in self._tiles(nb, by0, by1):
+            # The correction is computed on the tile plus a blend radius of context on each
+            # side (same pyramid grid as one big box) and added on the tile's own columns.
+            corr = self.blender.correction(
+                d[r0 - by0 : r1 - by0, e0 - c0 : e1 - c0],
+                mask[r0 - by0 : r1 - by0, e0 - c0 : e1 - c0],
+            )
+            dst = buf[r0:r1, t0:t1]
+            cv2.add(dst, corr[:, t0 - e0 : t1 - e0], dst=dst, dtype=cv2.CV_8U)
+        cv2.copyTo(self._zeros[: by1 - by0], self._neither8[by0:by1, c0:c1], box)
+
+    def _tiles(self, nb: np.ndarray, by0: int, by1: int) -> list[tuple[int, ...]]:
+        """The cheapest split of the band into column tiles (t0, t1, e0, e1, r0, r1): core
+        columns [t0, t1), context columns [e0, e1), rows [r0, r1) -- tight around the seam in
+        each tile, so a slanted seam does not cost its whole height over the whole width."""
+        c0, c1 = self._box_cols
+        R, A = self.blender.radius, self.blender.align
+        pad = -(-R // A) * A
+        Hi = self._shape[0]
+        seg = nb[c0:c1]
+        starts = np.arange(0, c1 - c0, A)
+        lo = np.minimum.reduceat(seg, starts)
+        hi = np.maximum.reduceat(seg, starts)
+        best, best_cost = [(c0, c1, c0, c1, by0, by1)], (c1 - c0) * (by1 - by0)
+        for width in self._tile_widths:
+            plan, cost = [], 0
+            for t0 in range(c0, c1, width):
+                t1 = min(c1, t0 + width)
+                e0, e1 = max(c0, t0 - pad), min(c1, t1 + pad)
+                b0, b1 = (e0 - c0) // A, -(-(e1 - c0) // A)
+                r0 = max(by0, (int(lo[b0:b1].min()) - R) // A * A)
+                r1 = min(by1, int(hi[b0:b1].max()) + R, Hi)
+                plan.append((t0, t1, e0, e1, r0, r1))
+                cost += (e1 - e0) * (r1 - r0) + TILE_OVERHEAD_PX
+            if cost < best_cost:
+                best, best_cost = plan, cost
+        return best
+
+    # ----------------------------------------------------------------- results
+    @property
+    def seam(self) -> np.ndarray:
+        """(width,) per internal column: the first row that takes DF in the overlap."""
+        return self._nb
+
+    @property
+    def seam_mask(self) -> np.ndarray:
+        """(height, width) bool on the model's canvas: True where the last frame takes FF."""
+        Hi, _ = self._shape
+        rows = np.arange(Hi)[:, None]
+        internal = self._ffm & (~self._dfm | (rows < self._nb[None, :]))
+        return self.layout.to_model(internal)
+
+    def warped(self, name: str, image: np.ndarray) -> np.ndarray:
+        """``image`` warped onto the model's canvas exactly as the stitcher composes it
+        (DF with the current gains applied)."""
+        if name == "df" and self.compensator is not None:
+            image = self.compensator.apply(image)
+        return self.model.warp(name, image)

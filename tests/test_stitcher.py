@@ -1,0 +1,242 @@
+"""The per-frame compositor: API, errors, layouts, exactness outside the band, temporal seam.
+
+Most tests use a small synthetic model (no feature matching): FF is a pure translation on the
+canvas, DF a smooth barrel warp below it, overlapping FF's bottom band; both images are
+sampled from one texture on the canvas, so they agree in the overlap like a perfect alignment.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import stitching
+from stitching.mesh import MeshWarp
+from stitching.model import AlignmentModel
+from stitching.quality import seam_jitter
+
+SIZE = (320, 240)
+
+
+def synthetic_model(size=SIZE, overlap: int = 64, transpose: bool = False, flip: bool = False):
+    """FF above (translation), DF below (barrel warp, circular valid area), ``overlap`` rows
+    shared; ``transpose``/``flip`` give the same rig side by side / upside down."""
+    w, h = size
+    c = np.array([w / 2, h / 2])
+
+    def df_map(p):
+        q = (p - c) / w
+        q = q * (1 + 0.12 * (q**2).sum(axis=1, keepdims=True))
+        return q * w * 1.1 + [c[0] + 12, h - overlap + c[1] * 1.1]
+
+    meshes = {
+        "ff": MeshWarp.from_function(size, 8.0, lambda p: p + [12.0, 0.0]),
+        "df": MeshWarp.from_function(size, 8.0, df_map),
+    }
+    yy, xx = np.mgrid[0:h, 0:w]
+    valid = {
+        "ff": np.ones((h, w), bool),
+        "df": (xx - c[0]) ** 2 + (yy - c[1]) ** 2 < (0.6 * w) ** 2,
+    }
+    pts = np.concatenate([m.vertices.reshape(-1, 2) for m in meshes.values()])
+    lo = np.floor(pts.min(axis=0))
+    hi = np.ceil(pts.max(axis=0))
+    warps = {}
+    for n, m in meshes.items():
+        v = m.vertices - lo
+        if transpose:
+            v = v[..., ::-1]
+        warps[n] = MeshWarp(m.image_size, m.step, v)
+    cw, ch = (hi - lo + 1).astype(int)
+    if transpose:
+        cw, ch = ch, cw
+    if flip:
+        for n, m in warps.items():
+            v = m.vertices.copy()
+            axis = 0 if transpose else 1
+            v[..., axis] = (cw if transpose else ch) - 1 - v[..., axis]
+            warps[n] = MeshWarp(m.image_size, m.step, v)
+    return AlignmentModel((int(cw), int(ch)), warps, valid)
+
+
+def texture(shape, seed: int = 0, smooth: float = 2.0) -> np.ndarray:
+    """A colourful, multi-scale random texture (H, W, 3) uint8."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    out = np.zeros((h, w, 3), np.float32)
+    for sigma, amp in ((24, 60), (8, 30), (smooth, 18)):
+        n = rng.normal(0, 1, (h, w, 3)).astype(np.float32)
+        n = cv2.GaussianBlur(n, (0, 0), sigma)
+        out += n / (n.std() + 1e-6) * amp
+    return np.clip(out + 128, 0, 255).astype(np.uint8)
+
+
+def render(model: AlignmentModel, scene: np.ndarray, name: str) -> np.ndarray:
+    """The camera image ``name`` of a scene given on the model's canvas."""
+    mesh = model.warps[name]
+    w, h = mesh.image_size
+    ys, xs = np.mgrid[0:h, 0:w]
+    pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    canvas = mesh.map_points(pts).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(scene, canvas[..., 0], canvas[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)
+
+
+def noisy(image: np.ndarray, rng: np.random.Generator, sigma: float = 2.0, gain: float = 1.0):
+    out = image.astype(np.float32) * gain + rng.normal(0, sigma, image.shape).astype(np.float32)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return synthetic_model()
+
+
+@pytest.fixture(scope="module")
+def scene(model):
+    w, h = model.canvas_size
+    return texture((h, w))
+
+
+@pytest.fixture(scope="module")
+def pair(model, scene):
+    return render(model, scene, "ff"), render(model, scene, "df")
+
+
+def hard_composite(st: stitching.Stitcher, ff, df) -> np.ndarray:
+    """What the frame must be outside the band: FF where the seam mask says, else DF."""
+    wf = st.warped("ff", ff)
+    wd = st.warped("df", df)
+    return np.where(st.seam_mask[..., None], wf, wd)
+
+
+def outside(band, shape) -> np.ndarray:
+    x0, y0, x1, y1 = band
+    keep = np.ones(shape, bool)
+    keep[y0:y1, x0:x1] = False
+    return keep
+
+
+def test_stitch_returns_a_canvas_frame_and_a_seam_mask(model, pair):
+    st = stitching.Stitcher(model)
+    frame = st.stitch(*pair)
+    w, h = model.canvas_size
+    assert frame.shape == (h, w, 3) and frame.dtype == np.uint8
+    mask = st.seam_mask
+    assert mask.shape == (h, w) and mask.dtype == bool
+    ffm = model.warp("ff", np.full(pair[0].shape, 255, np.uint8))[..., 0] > 0
+    dfm = model.warp("df", np.full(pair[1].shape, 255, np.uint8))[..., 0] > 0
+    # FF where only FF shows, DF where only DF shows, a seam somewhere in the overlap.
+    assert mask[ffm & ~dfm].mean() > 0.99
+    assert not mask[dfm & ~ffm].any()
+    both = ffm & dfm
+    assert 0.05 < mask[both].mean() < 0.95
+    # FF above the seam, DF below: in every column of the overlap the mask is one run.
+    cols = np.nonzero(both.any(axis=0))[0]
+    for x in cols[:: max(1, len(cols) // 20)]:
+        col = mask[both[:, x], x]
+        assert (np.diff(col.astype(int)) <= 0).all()
+
+
+def test_outside_the_band_the_frame_is_the_warped_images(model, pair):
+    st = stitching.Stitcher(model, exposure=False)
+    frame = st.stitch(*pair)
+    keep = outside(st.band, frame.shape[:2])
+    assert keep.mean() > 0.6  # the band is a small part of the frame
+    expected = np.where(st.seam_mask[..., None], model.warp("ff", pair[0]),
+                        model.warp("df", pair[1]))
+    np.testing.assert_array_equal(frame[keep], expected[keep])
+    # Inside the band the blend stays close to both images (they agree in the overlap).
+    x0, y0, x1, y1 = st.band
+    assert np.abs(frame[y0:y1, x0:x1].astype(int) - expected[y0:y1, x0:x1]).mean() < 4
+
+
+@pytest.mark.parametrize("transpose,flip", [(True, False), (False, True), (True, True)])
+def test_other_layouts_match_the_upright_one(transpose, flip, scene):
+    upright = synthetic_model()
+    other = synthetic_model(transpose=transpose, flip=flip)
+    ff, df = render(upright, scene, "ff"), render(upright, scene, "df")
+    a = stitching.Stitcher(upright, exposure=False).stitch(ff, df)
+    st = stitching.Stitcher(other, exposure=False)
+    b = st.stitch(ff, df)
+    if flip:
+        b = b[:, ::-1] if transpose else b[::-1]
+    if transpose:
+        b = np.swapaxes(b, 0, 1)
+    assert b.shape == a.shape
+    # Same result up to the rasterisation of the (transposed) mesh triangles' edges.
+    assert np.mean(np.abs(a.astype(int) - b) > 8) < 0.01
+    keep = outside(st.band, st.seam_mask.shape)
+    expected = hard_composite(st, ff, df)
+    np.testing.assert_array_equal(st.stitch(ff, df)[keep], expected[keep])
+
+
+def test_a_frame_of_the_wrong_size_is_refused(model, pair):
+    st = stitching.Stitcher(model)
+    ff, df = pair
+    small = cv2.resize(ff, (ff.shape[1] // 2, ff.shape[0] // 2))
+    with pytest.raises(stitching.FrameSizeError, match=r"FF frame is 160x120 .* made for 320x240"):
+        st.stitch(small, df)
+    with pytest.raises(stitching.FrameSizeError, match="DF frame is 240x320"):
+        st.stitch(ff, np.ascontiguousarray(np.swapaxes(df, 0, 1)))
+    with pytest.raises(stitching.FrameSizeError, match="BGR"):
+        st.stitch(ff, df[..., 0])
+    with pytest.raises(stitching.FrameSizeError, match="dtype"):
+        st.stitch(ff.astype(np.float32), df)
+    assert issubclass(stitching.FrameSizeError, ValueError)
+
+
+def test_out_parameter_and_fresh_arrays(model, pair):
+    st = stitching.Stitcher(model)
+    a = st.stitch(*pair)
+    b = st.stitch(*pair)
+    assert a is not b and not np.shares_memory(a, b)
+    out = np.zeros_like(a)
+    assert st.stitch(*pair, out=out) is out
+    np.testing.assert_array_equal(out, b)
+
+
+def test_ff_translation_is_copied_not_remapped(model):
+    st = stitching.Stitcher(model)
+    assert st._ff_offset == (0, 0)
+    assert stitching.Stitcher(synthetic_model(transpose=True))._ff_offset is None
+
+
+def test_temporal_term_keeps_the_seam_on_a_static_noisy_scene(model, scene):
+    ff0, df0 = render(model, scene, "ff"), render(model, scene, "df")
+
+    def jitter(temporal: bool) -> float:
+        rng = np.random.default_rng(7)
+        st = stitching.Stitcher(model, temporal=temporal)
+        masks = []
+        for _ in range(12):
+            st.stitch(noisy(ff0, rng), noisy(df0, rng))
+            masks.append(st.seam_mask)
+        return seam_jitter(masks[1:])
+
+    still, free = jitter(True), jitter(False)
+    assert still <= 0.25
+    assert free > 4 * still + 0.5
+
+
+def test_seam_avoids_a_strong_difference(model, scene):
+    """An object seen by FF only (a ghost) inside the overlap: the seam goes around it."""
+    ff, df = render(model, scene, "ff"), render(model, scene, "df")
+    st = stitching.Stitcher(model, temporal=False, exposure=False)
+    st.stitch(ff, df)
+    (ox0, oy0, ox1, oy1) = st._overlap_box
+    cx = (ox0 + ox1) // 2
+    y_seam = int(st.seam[cx])
+    ghost = ff.copy()
+    sx, sy = st._ff_offset
+    fx0, fy0 = st._ff_rect[:2]
+    # A 40x12 block of high-contrast stripes on FF, centred on the seam's current place.
+    x0, y0 = cx - 20 - fx0 + sx, y_seam - 6 - fy0 + sy
+    stripes = np.where((np.arange(40) // 3) % 2, 255, 0).astype(np.uint8)
+    ghost[y0 : y0 + 12, x0 : x0 + 40] = stripes[None, :, None]
+    st.stitch(ghost, df)
+    mask = st.seam_mask
+    # The block's pixels all come from one side (DF: the seam passed above it, or FF).
+    block = mask[y_seam - 6 : y_seam + 6, cx - 16 : cx + 16]
+    assert block.mean() < 0.1 or block.mean() > 0.9
