@@ -28,8 +28,69 @@ class FlowDensifier:
     spacing: int = 6
     consistency: float = 1.0
     margin: int = 4
+    df_spacing: int = 4
 
     def correspondences(
+        self,
+        ff: np.ndarray,
+        df: np.ndarray,
+        df_mesh: MeshWarp,
+        ff_valid: np.ndarray,
+        df_valid: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(ff_points, df_points), both (N, 2): flow computed in FF's frame and in DF's.
+
+        Each frame puts the other image's border inside the picture, where flow patches
+        straddle it; in its own frame an image's border is the picture's edge, which DIS
+        handles. So the FF-frame flow serves the overlap near FF's edges and the DF-frame
+        flow the overlap near the fisheye's rim.
+        """
+        a_ff, a_df = self.in_ff_frame(ff, df, df_mesh, ff_valid, df_valid)
+        b_ff, b_df = self.in_df_frame(ff, df, df_mesh, ff_valid, df_valid)
+        return np.concatenate([a_ff, b_ff]), np.concatenate([a_df, b_df])
+
+    def in_df_frame(self, ff, df, df_mesh, ff_valid, df_valid):
+        """Correspondences from DIS flow between DF and FF resampled into DF's frame."""
+        h, w = df.shape[:2]
+        fh, fw = ff.shape[:2]
+        ys, xs = np.mgrid[0:h, 0:w]
+        pos = df_mesh.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
+        pos = np.nan_to_num(pos, nan=-10.0).reshape(h, w, 2).astype(np.float32)
+        map_x, map_y = np.ascontiguousarray(pos[..., 0]), np.ascontiguousarray(pos[..., 1])
+        ff_gray = cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY)
+        df_gray = cv2.cvtColor(df, cv2.COLOR_BGR2GRAY)
+        warped = cv2.remap(ff_gray, map_x, map_y, cv2.INTER_LINEAR, borderValue=0)
+        seen = cv2.remap(ff_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
+        inside = (map_x >= 0) & (map_x <= fw - 1) & (map_y >= 0) & (map_y <= fh - 1)
+        overlap = seen & inside & df_valid
+        overlap = cv2.erode(overlap.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
+        if overlap.sum() < 100:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        warped = np.where(overlap, warped, df_gray)
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        forward = dis.calc(df_gray, warped, None)
+        backward = dis.calc(warped, df_gray, None)
+        gy, gx = np.mgrid[0 : h : self.df_spacing, 0 : w : self.df_spacing]
+        gx, gy = gx.ravel(), gy.ravel()
+        keep = overlap[gy, gx]
+        gx, gy = gx[keep], gy[keep]
+        f = forward[gy, gx]
+        tx = (gx + f[:, 0]).astype(np.float32)[None, :]
+        ty = (gy + f[:, 1]).astype(np.float32)[None, :]
+        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR)[0]
+        consistent = np.linalg.norm(f + back, axis=1) < self.consistency
+        ff_x = cv2.remap(map_x, tx, ty, cv2.INTER_LINEAR)[0]
+        ff_y = cv2.remap(map_y, tx, ty, cv2.INTER_LINEAR)[0]
+        landed = overlap[
+            np.clip(np.round(ty[0]).astype(int), 0, h - 1),
+            np.clip(np.round(tx[0]).astype(int), 0, w - 1),
+        ]
+        good = consistent & landed & (ff_x >= 0) & (ff_y >= 0)
+        ff_pts = np.stack([ff_x[good], ff_y[good]], axis=1).astype(np.float64)
+        df_pts = np.stack([gx[good], gy[good]], axis=1).astype(np.float64)
+        return ff_pts, df_pts
+
+    def in_ff_frame(
         self,
         ff: np.ndarray,
         df: np.ndarray,

@@ -179,24 +179,57 @@ class IntegratedWarp:
         return MeshWarp(tuple(ff_size), self.step, moved.reshape(grid.shape))
 
 
-def _extend(values: np.ndarray, known: np.ndarray, shape, scales=(1, 2, 4, 8, 16)) -> np.ndarray:
-    """Normalised convolution of (N, 2) vertex ``values`` known at ``known`` over the grid.
+def _extend(
+    values: np.ndarray, known: np.ndarray, shape, scales=(1, 2, 4, 8, 16), damping: float = 1.0
+) -> np.ndarray:
+    """First-order normalised convolution of (N, 2) vertex ``values`` known at ``known``.
 
-    A sum of Gaussians (sigma = ``scales`` vertices, weighted 1/sigma^2 so that near data the
-    finest scale dominates) divided by the same sum of the mask: smooth, bounded, and defined
-    far from any data.
+    At every vertex c a weighted affine fit v(p) ~ a + b.(p - c) over the known vertices,
+    with weights g(p - c) a sum of Gaussians (sigma = ``scales`` vertices, weighted
+    1/sigma^2 so that near data the finest scale dominates); the fit's value a is returned.
+    All weighted moments are Gaussian blurs of the grid, so this is a handful of convolutions.
+    ``damping`` (vertices^2) regularises the slope b towards 0 where the data are one-sided
+    or sparse, so far from any data the extension tends to the local mean (bounded).
     """
+    rows, cols = shape
     mask = known.reshape(shape).astype(np.float64)
-    v = (values * known[:, None]).reshape(shape + (2,))
-    num = np.zeros(shape + (2,))
-    den = np.zeros(shape)
+    gy, gx = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    v = values.reshape(rows, cols, 2) * mask[..., None]
+    fields = {
+        "m": mask,
+        "mx": mask * gx,
+        "my": mask * gy,
+        "mxx": mask * gx * gx,
+        "mxy": mask * gx * gy,
+        "myy": mask * gy * gy,
+    }
+    vector_fields = {"v": v, "vx": v * gx[..., None], "vy": v * gy[..., None]}
+    blurred = {k: np.zeros_like(f) for k, f in {**fields, **vector_fields}.items()}
     for s in scales:
         k = int(4 * s) | 1
-        weight = 1.0 / s**2
-        num += weight * cv2.GaussianBlur(v, (k, k), s, borderType=cv2.BORDER_CONSTANT)
-        den += weight * cv2.GaussianBlur(mask, (k, k), s, borderType=cv2.BORDER_CONSTANT)
-    out = num / np.maximum(den, 1e-300)[..., None]
-    return out.reshape(-1, 2)
+        for name, f in {**fields, **vector_fields}.items():
+            blurred[name] += cv2.GaussianBlur(f, (k, k), s, borderType=cv2.BORDER_CONSTANT) / s**2
+    b = blurred
+    m0 = np.maximum(b["m"], 1e-300)
+    # Moments about the vertex c = (gx, gy).
+    sx = b["mx"] - gx * b["m"]
+    sy = b["my"] - gy * b["m"]
+    sxx = b["mxx"] - 2 * gx * b["mx"] + gx * gx * b["m"]
+    syy = b["myy"] - 2 * gy * b["my"] + gy * gy * b["m"]
+    sxy = b["mxy"] - gx * b["my"] - gy * b["mx"] + gx * gy * b["m"]
+    A = np.stack(
+        [np.stack([m0, sx, sy], -1), np.stack([sx, sxx, sxy], -1), np.stack([sy, sxy, syy], -1)],
+        -2,
+    )
+    rhs = np.stack([b["v"], b["vx"] - gx[..., None] * b["v"], b["vy"] - gy[..., None] * b["v"]], -2)
+    # Normalise by the mass so vertices far from all data stay well conditioned; the
+    # damping then adds `damping` vertices^2 of slope prior per unit mass.
+    scale = 1.0 / m0
+    A = A * scale[..., None, None]
+    A[..., 1, 1] += damping
+    A[..., 2, 2] += damping
+    solution = np.linalg.solve(A, rhs * scale[..., None, None])
+    return solution[..., 0, :].reshape(-1, 2)
 
 
 def _u_axis_weight(points: np.ndarray, Hg: np.ndarray) -> np.ndarray:
