@@ -5,8 +5,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$ROOT/scripts/setup.sh"
 cd "$ROOT"
 if [ "$#" -eq 0 ]; then
-    # Until the live service lands: align the embedded demo rig and write a report.
-    mkdir -p out
-    set -- align --demo pano_level -o out/model.npz --report out/report.png
+    # The live service; with no camera configured it runs the embedded demo.
+    set -- serve
 fi
 exec "$VENV/bin/telestitch" "$@"
