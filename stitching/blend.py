@@ -87,7 +87,7 @@ class MultiBandBlender:
         if len(off) == 0:
             return 1
         reach = max(n // 2 - off.min(), off.max() - n // 2 + 1)
-        return int(np.ceil(reach * 1.25)) + 2
+        return int(np.ceil(reach * 1.1)) + 2
 
 
 def _channels(weight: np.ndarray, like: np.ndarray) -> np.ndarray:

@@ -99,9 +99,10 @@ def _pow2_at_least(x: float) -> int:
 
 
 DEFAULT_TEMPORAL_WEIGHT = 0.5
-#: Multi-band levels: a ~50 px transition (blend radius 49 px) hides gain residue and small
-#: misalignment; 5 levels double the band's height and cost ~1.5x more at 1280x720.
-DEFAULT_BANDS = 4
+#: Multi-band levels: 3 give a ~2 x 23 px transition, enough to hide the gain residue and
+#: small misalignment once gains are compensated; 4 (radius 43 px) cost ~0.6 ms more per
+#: 640x480 frame and ~1.5 ms more per 1280x720 frame.
+DEFAULT_BANDS = 3
 #: Blend tiling: the fixed cost of one more tile, in pixels of band area.
 TILE_OVERHEAD_PX = 5000
 
@@ -111,7 +112,7 @@ class Stitcher:
 
     ``temporal`` switches eq. 14 (seam temporal propagation) on or off; ``temporal_weight``
     is its penalty per working-grid row of distance to the previous seam. ``bands`` is the
-    number of multi-band levels (default 4). ``seam_scale`` is the seam's working resolution
+    number of multi-band levels (default 3). ``seam_scale`` is the seam's working resolution
     along the seam (1/2, 1/4, ...; default: the largest keeping the overlap at most 100 cells
     wide), rows are sampled twice as finely. ``gain_smoothing`` is the weight of each new gain
     estimate (``exposure=False`` turns gain compensation off). ``difference_weight`` > 0 adds
@@ -168,8 +169,11 @@ class Stitcher:
         fx0, fy0, fx1, fy1 = self._tables["ff"][0]
         self._ff_rect = (fx0, fy0, fx1, fy1)
         self._ff_buf = None if self._ff_offset else np.zeros((fy1 - fy0, fx1 - fx0, 3), np.uint8)
+        self._ff_zeros = None if self._ff_offset else np.zeros_like(self._ff_buf)
 
         self._out = np.zeros((Hi, Wi, 3), np.uint8)
+        dw, dh = self._sizes["df"]
+        self._df_gain_buf = np.empty((dh, dw, 3), np.uint8)  # DF after gain, reused
         V = self._ffm & self._dfm
         self._overlap = V
         self._has_overlap = bool(V.any())
@@ -197,7 +201,7 @@ class Stitcher:
         self._gain_samples(full["ff"] & full["df"])
         self.timings: dict[str, float] = dict.fromkeys(STAGES, 0.0)
         self._nb = np.full(Wi, Hi, np.int64)
-        self._last_seam: SeamPath | None = None
+        self._last_seam: SeamPath | None = None  # the last working-resolution seam
 
     # ----------------------------------------------------------------- set-up helpers
     def _internal_table(self, t, canvas_hw):
@@ -360,7 +364,7 @@ class Stitcher:
             self.compensator.update(
                 ff.reshape(-1, 3)[self._samples["ff"]], df.reshape(-1, 3)[self._samples["df"]]
             )
-            df = self.compensator.apply(df)
+            df = self.compensator.apply(df, out=self._df_gain_buf)
         t1 = clock()
         (dx0, dy0, dx1, dy1), dm1, dm2 = self._tables["df"]
         Od = buf[dy0:dy1, dx0:dx1]
@@ -374,7 +378,7 @@ class Stitcher:
             _, fm1, fm2 = self._tables["ff"]
             F = cv2.remap(ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf,
                           borderMode=cv2.BORDER_CONSTANT)
-            cv2.copyTo(np.zeros_like(F), self._ff_blank8, F)
+            cv2.copyTo(self._ff_zeros, self._ff_blank8, F)
         t2 = clock()
         nb = self._find_seam(F, buf)
         t3 = clock()
