@@ -57,38 +57,20 @@ class FlowDensifier:
         pos = df_mesh.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
         pos = np.nan_to_num(pos, nan=-10.0).reshape(h, w, 2).astype(np.float32)
         map_x, map_y = np.ascontiguousarray(pos[..., 0]), np.ascontiguousarray(pos[..., 1])
-        ff_gray = cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY)
-        df_gray = cv2.cvtColor(df, cv2.COLOR_BGR2GRAY)
-        warped = cv2.remap(ff_gray, map_x, map_y, cv2.INTER_LINEAR, borderValue=0)
-        seen = cv2.remap(ff_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
         inside = (map_x >= 0) & (map_x <= fw - 1) & (map_y >= 0) & (map_y <= fh - 1)
-        overlap = seen & inside & df_valid
-        overlap = cv2.erode(overlap.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
-        if overlap.sum() < 100:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        warped = np.where(overlap, warped, df_gray)
-        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        forward = dis.calc(df_gray, warped, None)
-        backward = dis.calc(warped, df_gray, None)
         gy, gx = np.mgrid[0 : h : self.df_spacing, 0 : w : self.df_spacing]
-        gx, gy = gx.ravel(), gy.ravel()
-        keep = overlap[gy, gx]
-        gx, gy = gx[keep], gy[keep]
-        f = forward[gy, gx]
-        tx = (gx + f[:, 0]).astype(np.float32)[None, :]
-        ty = (gy + f[:, 1]).astype(np.float32)[None, :]
-        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR)[0]
-        consistent = np.linalg.norm(f + back, axis=1) < self.consistency
-        ff_x = cv2.remap(map_x, tx, ty, cv2.INTER_LINEAR)[0]
-        ff_y = cv2.remap(map_y, tx, ty, cv2.INTER_LINEAR)[0]
-        landed = overlap[
-            np.clip(np.round(ty[0]).astype(int), 0, h - 1),
-            np.clip(np.round(tx[0]).astype(int), 0, w - 1),
-        ]
-        good = consistent & landed & (ff_x >= 0) & (ff_y >= 0)
-        ff_pts = np.stack([ff_x[good], ff_y[good]], axis=1).astype(np.float64)
-        df_pts = np.stack([gx[good], gy[good]], axis=1).astype(np.float64)
-        return ff_pts, df_pts
+        ff_pts, df_pts = self._track(
+            cv2.cvtColor(df, cv2.COLOR_BGR2GRAY),
+            df_valid & inside,
+            ff,
+            ff_valid,
+            map_x,
+            map_y,
+            gx.ravel(),
+            gy.ravel(),
+            margin=2,
+        )
+        return df_pts, ff_pts
 
     def in_ff_frame(
         self,
@@ -98,49 +80,67 @@ class FlowDensifier:
         ff_valid: np.ndarray,
         df_valid: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(ff_points, df_points), both (N, 2), over the overlap of FF with the warped DF.
+        """Correspondences from DIS flow between FF and DF pre-warped into FF's frame.
 
         ``df_mesh`` maps DF pixels to FF pixel coordinates (the pre-alignment).
         """
         h, w = ff.shape[:2]
         map_x, map_y = df_mesh.inverse_maps((w, h), df_valid)
-        ff_gray = cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY)
-        df_gray = cv2.cvtColor(df, cv2.COLOR_BGR2GRAY)
-        warped = cv2.remap(df_gray, map_x, map_y, cv2.INTER_LINEAR, borderValue=0)
-        seen = cv2.remap(df_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
-        overlap = seen & (map_x >= 0) & ff_valid
-        overlap = (
-            cv2.erode(overlap.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=self.margin)
-            > 0
-        )
-        if overlap.sum() < 100:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        # Outside the overlap the flow would chase black borders; fill it with FF itself.
-        warped = np.where(overlap, warped, ff_gray)
-        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        forward = dis.calc(ff_gray, warped, None)
-        backward = dis.calc(warped, ff_gray, None)
         ys, xs = np.mgrid[
             self.margin : h - self.margin : self.spacing,
             self.margin : w - self.margin : self.spacing,
         ]
-        xs, ys = xs.ravel(), ys.ravel()
+        return self._track(
+            cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY),
+            ff_valid & (map_x >= 0),
+            df,
+            df_valid,
+            map_x,
+            map_y,
+            xs.ravel(),
+            ys.ravel(),
+            margin=self.margin,
+        )
+
+    def _track(self, frame, frame_valid, other, other_valid, map_x, map_y, xs, ys, margin):
+        """Flow from ``frame`` to ``other`` resampled into it by (map_x, map_y).
+
+        Returns (points in ``frame``, the matching points in ``other``) for the sample points
+        (xs, ys) inside the overlap whose flow passes the forward-backward check and lands
+        inside the overlap again.
+        """
+        h, w = frame.shape
+        warped = cv2.remap(
+            cv2.cvtColor(other, cv2.COLOR_BGR2GRAY), map_x, map_y, cv2.INTER_LINEAR, borderValue=0
+        )
+        seen = cv2.remap(other_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
+        overlap = (seen & frame_valid).astype(np.uint8)
+        overlap = cv2.erode(overlap, np.ones((3, 3), np.uint8), iterations=margin) > 0
+        if overlap.sum() < 100:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        # Outside the overlap the flow would chase black borders; fill it with the frame.
+        warped = np.where(overlap, warped, frame)
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        forward = dis.calc(frame, warped, None)
+        backward = dis.calc(warped, frame, None)
         keep = overlap[ys, xs]
         xs, ys = xs[keep], ys[keep]
         f = forward[ys, xs]
-        tx = (xs + f[:, 0]).astype(np.float32)
-        ty = (ys + f[:, 1]).astype(np.float32)
-        back = cv2.remap(backward, tx[:, None], ty[:, None], cv2.INTER_LINEAR)[:, 0]
+        # 1 x N maps: cv2.remap refuses maps of more than 32767 rows.
+        tx = (xs + f[:, 0]).astype(np.float32)[None, :]
+        ty = (ys + f[:, 1]).astype(np.float32)[None, :]
+        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR)[0]
         consistent = np.linalg.norm(f + back, axis=1) < self.consistency
-        df_x = cv2.remap(map_x, tx[:, None], ty[:, None], cv2.INTER_LINEAR)[:, 0]
-        df_y = cv2.remap(map_y, tx[:, None], ty[:, None], cv2.INTER_LINEAR)[:, 0]
-        inside = overlap[
-            np.clip(np.round(ty).astype(int), 0, h - 1), np.clip(np.round(tx).astype(int), 0, w - 1)
+        other_x = cv2.remap(map_x, tx, ty, cv2.INTER_LINEAR)[0]
+        other_y = cv2.remap(map_y, tx, ty, cv2.INTER_LINEAR)[0]
+        landed = overlap[
+            np.clip(np.round(ty[0]).astype(int), 0, h - 1),
+            np.clip(np.round(tx[0]).astype(int), 0, w - 1),
         ]
-        good = consistent & inside & (df_x >= 0) & (df_y >= 0)
-        ff_pts = np.stack([xs[good], ys[good]], axis=1).astype(np.float64)
-        df_pts = np.stack([df_x[good], df_y[good]], axis=1).astype(np.float64)
-        return ff_pts, df_pts
+        good = consistent & landed & (other_x >= 0) & (other_y >= 0)
+        frame_pts = np.stack([xs[good], ys[good]], axis=1).astype(np.float64)
+        other_pts = np.stack([other_x[good], other_y[good]], axis=1).astype(np.float64)
+        return frame_pts, other_pts
 
 
 @dataclass(frozen=True)
