@@ -15,6 +15,7 @@ from .features import Matches, SiftMatcher
 from .images import check_image, valid_mask
 from .inliers import InlierSelection, MultiHomographyInliers
 from .integration import IntegratedWarp, fit_similarity
+from .lens_prior import LensPairPrior, fit_lens_prior
 from .mesh import MeshWarp
 from .model import AlignmentModel
 
@@ -41,10 +42,14 @@ class Aligner:
     refinements: int = 4
     dense_sigma: float = 12.0
     outlier_px: float = 3.0
+    lens_prior: bool = True
 
     def __post_init__(self):
         if self.rematcher is None:
             self.rematcher = PrewarpMatcher(self.matcher)
+
+    def _prior(self, df_pts, ff_pts, df_size, ff_size) -> LensPairPrior | None:
+        return fit_lens_prior(df_pts, ff_pts, df_size, ff_size) if self.lens_prior else None
 
     def match(self, ff, df, ff_valid, df_valid) -> tuple[Matches, InlierSelection]:
         """Stages 1-2: putative matches and the multi-homography inliers among them."""
@@ -84,11 +89,15 @@ class Aligner:
         inl = matches.subset(selection.mask)
         Hg = fit_homography(inl.df, inl.ff)
         ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
+        prior = None
         for _ in range(self.rematch_rounds if self.rematcher else 0):
             extra = self.rematcher.matches(ff, df, df_mesh, ff_valid, df_valid, ff_features)
             matches, selection = self._select(matches.concat(extra))
             inl = matches.subset(selection.mask)
-            ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
+            prior = self._prior(inl.df, inl.ff, df_size, ff_size)
+            ff_mesh, df_mesh = self.warp.build(
+                inl.df, inl.ff, Hg, df_size, ff_size, df_valid, prior
+            )
         ff_pts, df_pts = inl.ff, inl.df
         dense = 0
         warp = self.warp
@@ -99,13 +108,14 @@ class Aligner:
             ff_pts = np.concatenate([inl.ff, add_ff])
             df_pts = np.concatenate([inl.df, add_df])
             warp = replace(self.warp, sigma=self.dense_sigma)
-            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
+            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
             # Robust refit: flow vectors the fitted warp cannot explain are outliers.
             gap = np.linalg.norm(df_mesh.map_points(df_pts) - ff_pts, axis=1)
             fits = np.nan_to_num(gap, nan=np.inf) < self.outlier_px
             ff_pts, df_pts = ff_pts[fits], df_pts[fits]
             dense = int(fits[len(inl) :].sum())
-            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid)
+            prior = self._prior(df_pts, ff_pts, df_size, ff_size) or prior
+            ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
 
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
         model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid)

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from .dlt import apply_homography, moving_dlt
+from .lens_prior import LensPairPrior
 from .mesh import MeshWarp
 
 
@@ -76,6 +77,7 @@ class IntegratedWarp:
     transition: float = 80.0
     overlap_reach: float = 24.0
     support: float = 16.0
+    prior_reach: float = 0.1
 
     def build(
         self,
@@ -85,12 +87,16 @@ class IntegratedWarp:
         df_size: tuple[int, int],
         ff_size: tuple[int, int],
         df_valid: np.ndarray,
+        prior: LensPairPrior | None = None,
     ) -> tuple[MeshWarp, MeshWarp]:
-        """(ff_mesh, df_mesh), both mapping their image into FF pixel coordinates."""
+        """(ff_mesh, df_mesh), both mapping their image into FF pixel coordinates.
+
+        ``prior`` (weight="extend" only) guides the warp where there are no correspondences.
+        """
         grid = MeshWarp.grid(df_size, self.step)
         centres = grid.reshape(-1, 2)
         if self.weight == "extend":
-            positions = self._extended(df_pts, ff_pts, grid, ff_size, df_valid)
+            positions = self._extended(df_pts, ff_pts, grid, ff_size, df_valid, prior)
             ff_mesh = MeshWarp(tuple(ff_size), self.step, MeshWarp.grid(ff_size, self.step))
             return ff_mesh, MeshWarp(tuple(df_size), self.step, positions)
         Hl = _normalised(moving_dlt(df_pts, ff_pts, centres, self.sigma, self.gamma))
@@ -106,7 +112,7 @@ class IntegratedWarp:
         ff_mesh = self._reference_mesh(df_pts, ff_pts, Hg, far_model, ff_size, df_pts)
         return ff_mesh, df_mesh
 
-    def _extended(self, df_pts, ff_pts, grid, ff_size, df_valid) -> np.ndarray:
+    def _extended(self, df_pts, ff_pts, grid, ff_size, df_valid, prior) -> np.ndarray:
         """DF vertex positions: Moving DLT where correspondences are, a smooth extension of its
         displacement from the similarity S over the rest of the overlap, and S far from it.
 
@@ -126,9 +132,30 @@ class IntegratedWarp:
         to_data = cv2.distanceTransform(seeds, cv2.DIST_L2, 3)
         xi = np.clip(np.round(centres[:, 0]).astype(int), 0, w - 1)
         yi = np.clip(np.round(centres[:, 1]).astype(int), 0, h - 1)
-        supported = np.flatnonzero(to_data[yi, xi] <= self.support)
-        Hl = moving_dlt(df_pts, ff_pts, centres[supported], self.sigma, self.gamma)
-        local = apply_homography(Hl, centres[supported])
+        if prior is not None:
+            # Moving DLT on the prior's output: local homographies that correct the lens
+            # prior near the data and tend to the identity-like global fit far from it, so
+            # the warp extrapolates along the lenses' curvature.
+            rectified = prior.map(df_pts)
+            usable = np.isfinite(rectified).all(axis=1)
+            at = prior.map(centres)
+            fw, fh = ff_size
+            # Near FF only: towards FF's image plane horizon the prior runs off to infinity.
+            near_ff = (
+                (at[:, 0] > -self.prior_reach * fw)
+                & (at[:, 0] < (1 + self.prior_reach) * fw)
+                & (at[:, 1] > -self.prior_reach * fh)
+                & (at[:, 1] < (1 + self.prior_reach) * fh)
+            )
+            supported = np.flatnonzero(np.isfinite(at).all(axis=1) & near_ff)
+            Hl = moving_dlt(
+                rectified[usable], ff_pts[usable], at[supported], self.sigma, self.gamma
+            )
+            local = apply_homography(Hl, at[supported])
+        else:
+            supported = np.flatnonzero(to_data[yi, xi] <= self.support)
+            Hl = moving_dlt(df_pts, ff_pts, centres[supported], self.sigma, self.gamma)
+            local = apply_homography(Hl, centres[supported])
         finite = np.isfinite(local).all(axis=1)
         supported, local = supported[finite], local[finite]
         S = fit_similarity(centres[supported], local)
