@@ -39,7 +39,7 @@ class Aligner:
     densifier: FlowDensifier | None = field(default_factory=FlowDensifier)
     rematcher: PrewarpMatcher | None = None
     rematch_rounds: int = 1
-    refinements: int = 4
+    refinements: int = 2
     dense_sigma: float = 12.0
     outlier_px: float = 3.0
     lens_prior: bool = True
@@ -48,8 +48,14 @@ class Aligner:
         if self.rematcher is None:
             self.rematcher = PrewarpMatcher(self.matcher)
 
-    def _prior(self, df_pts, ff_pts, df_size, ff_size) -> LensPairPrior | None:
-        return fit_lens_prior(df_pts, ff_pts, df_size, ff_size) if self.lens_prior else None
+    def _prior(self, df_pts, ff_pts, df_size, ff_size, start=None) -> LensPairPrior | None:
+        if not self.lens_prior:
+            return None
+        fitted = fit_lens_prior(df_pts, ff_pts, df_size, ff_size, start=start)
+        if fitted is None or (start is not None and fitted.rms > max(2.0, 1.5 * start.rms)):
+            # Dense flow on the robot's own body or on moving things can spoil a refit.
+            return start
+        return fitted
 
     def match(self, ff, df, ff_valid, df_valid) -> tuple[Matches, InlierSelection]:
         """Stages 1-2: putative matches and the multi-homography inliers among them."""
@@ -114,12 +120,15 @@ class Aligner:
             fits = np.nan_to_num(gap, nan=np.inf) < self.outlier_px
             ff_pts, df_pts = ff_pts[fits], df_pts[fits]
             dense = int(fits[len(inl) :].sum())
-            prior = self._prior(df_pts, ff_pts, df_size, ff_size) or prior
+            prior = self._prior(df_pts, ff_pts, df_size, ff_size, start=prior)
             ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
 
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
         model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid)
-        residual = check_residual(model, ff_pts, df_pts)
+        residual = check_residual(model, inl.ff, inl.df)
+        dense_gap = np.linalg.norm(
+            model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1
+        )
         model.inlier_matches = (inl.ff.copy(), inl.df.copy())
         model.stats.update(
             matches=len(matches),
@@ -130,6 +139,8 @@ class Aligner:
             correspondences=len(ff_pts),
             residual_px=float(np.sqrt(np.mean(residual**2))),
             residual_p90_px=float(np.percentile(residual, 90)),
+            dense_residual_px=float(np.sqrt(np.nanmean(dense_gap**2))),
+            lens_prior_rms_px=prior.rms if prior is not None else None,
             seconds=time.perf_counter() - started,
             far_model=warp.far,
             weight=warp.weight,

@@ -133,8 +133,16 @@ def alignment_report(model, ff: np.ndarray, df: np.ndarray, max_matches: int = 3
     ]
     text = np.zeros((24 * len(lines) + 8, top.shape[1], 3), np.uint8)
     for i, line in enumerate(lines):
-        cv2.putText(text, line, (8, 22 + 24 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            text,
+            line,
+            (8, 22 + 24 * i),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return np.vstack([text, top, bottom])
 
 
@@ -155,13 +163,24 @@ def add_stitch_command(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--df", required=True, help="downward-facing fisheye video or image")
     p.add_argument("--model", help="alignment model (.npz from `telestitch align`)")
     p.add_argument("-o", "--output", required=True, help="output .mp4 (or .png/.jpg: one frame)")
-    p.add_argument("--max-skew", type=float, default=0.1,
-                   help="largest FF-DF time difference of a pair, seconds (default 0.1)")
-    p.add_argument("--df-offset", type=float, default=0.0,
-                   help="seconds added to DF times before pairing (default 0)")
+    p.add_argument(
+        "--max-skew",
+        type=float,
+        default=0.1,
+        help="largest FF-DF time difference of a pair, seconds (default 0.1)",
+    )
+    p.add_argument(
+        "--df-offset",
+        type=float,
+        default=0.0,
+        help="seconds added to DF times before pairing (default 0)",
+    )
     p.add_argument("--max-frames", type=int, help="stop after this many output frames")
-    p.add_argument("--no-temporal", action="store_true",
-                   help="turn the seam's temporal propagation (eq. 14) off")
+    p.add_argument(
+        "--no-temporal",
+        action="store_true",
+        help="turn the seam's temporal propagation (eq. 14) off",
+    )
     p.add_argument("--codec", help="encoder (default libx264, else what PyAV has)")
     p.add_argument("--crf", type=int, default=20, help="x264 quality (default 20)")
     p.add_argument("--preset", default="veryfast", help="x264 preset (default veryfast)")
@@ -224,10 +243,21 @@ def run_stitch(args) -> int:
                     )
                 stitcher = Stitcher(model, temporal=not args.no_temporal)
                 if not image_out:
-                    writer = VideoWriter(out_path, model.canvas_size, ff_reader.fps or 30.0,
-                                         codec=args.codec, crf=args.crf, preset=args.preset)
-                bar = tqdm(total=total, unit="frame", disable=args.quiet or image_out,
-                           dynamic_ncols=True, desc="stitch")
+                    writer = VideoWriter(
+                        out_path,
+                        model.canvas_size,
+                        ff_reader.fps or 30.0,
+                        codec=args.codec,
+                        crf=args.crf,
+                        preset=args.preset,
+                    )
+                bar = tqdm(
+                    total=total,
+                    unit="frame",
+                    disable=args.quiet or image_out,
+                    dynamic_ncols=True,
+                    desc="stitch",
+                )
             t0 = time.perf_counter()
             frame = stitcher.stitch(ff.image, df.image)
             stitch_seconds.append(time.perf_counter() - t0)
@@ -275,6 +305,8 @@ def run_stitch(args) -> int:
             + (f"; alignment {align_seconds:.2f} s not counted)" if align_seconds else ")")
         )
         if stats.dropped or stats.ended_early:
-            print(f"  {stats.dropped} FF frames without a DF frame within {args.max_skew} s"
-                  + ("; DF ended before FF" if stats.ended_early else ""))
+            print(
+                f"  {stats.dropped} FF frames without a DF frame within {args.max_skew} s"
+                + ("; DF ended before FF" if stats.ended_early else "")
+            )
     return code

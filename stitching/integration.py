@@ -174,7 +174,7 @@ class IntegratedWarp:
             & (extended[:, 1] <= fh - 0.5)
         )
         grown = cv2.dilate(df_valid.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8) > 0
-        overlap = (lands & grown[yi, xi]) | known
+        overlap = lands & grown[yi, xi]
         outside = (~overlap).reshape(shape).astype(np.uint8)
         dist = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * self.step
         ramp = 1.0 - smoothstep(dist.reshape(-1) / self.transition)

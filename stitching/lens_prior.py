@@ -70,15 +70,24 @@ def fit_lens_prior(
     df_size: tuple[int, int],
     ff_size: tuple[int, int],
     iterations: int = 30,
+    start: LensPairPrior | None = None,
+    max_points: int = 600,
 ) -> LensPairPrior | None:
     """Levenberg-Marquardt fit (Huber-weighted) of the prior to DF->FF correspondences.
 
-    Initial guess: centred principal points, a 190-degree fisheye over the short side, a
+    ``start`` (a previous fit) warm-starts a shorter refinement. Initial guess otherwise:
+    centred principal points, a 190-degree fisheye over the short side, a
     100-degree FF, no distortion, and the rotation by orthogonal Procrustes of the two ray
     sets. Returns None when the fit does not explain the data (RMS > 8 px).
     """
     if len(df_pts) < 20:
         return None
+    if len(df_pts) > max_points:
+        # Ten parameters: a well-spread subset determines them as well as all points.
+        pick = np.random.default_rng(0).choice(len(df_pts), max_points, replace=False)
+        df_pts, ff_pts = df_pts[pick], ff_pts[pick]
+    if start is not None:
+        return _refine(start.params.copy(), df_pts, ff_pts, iterations // 3)
     dw, dh = df_size
     fw, fh = ff_size
     p = np.array(
@@ -100,6 +109,11 @@ def fit_lens_prior(
     u, _, vt = np.linalg.svd(b.T @ a)
     R = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
     p[3:6] = cv2.Rodrigues(R)[0].ravel()
+    return _refine(p, df_pts, ff_pts, iterations)
+
+
+def _refine(p, df_pts, ff_pts, iterations) -> LensPairPrior | None:
+    """Huber-weighted Levenberg-Marquardt from ``p``; None if the fit stays poor."""
     steps = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1.0, 1e-3, 1.0, 1.0])
     lam = 1e-3
 

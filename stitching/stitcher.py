@@ -376,8 +376,9 @@ class Stitcher:
             F = ff[sy : sy + fy1 - fy0, sx : sx + fx1 - fx0]
         else:
             _, fm1, fm2 = self._tables["ff"]
-            F = cv2.remap(ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf,
-                          borderMode=cv2.BORDER_CONSTANT)
+            F = cv2.remap(
+                ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf, borderMode=cv2.BORDER_CONSTANT
+            )
             cv2.copyTo(self._ff_zeros, self._ff_blank8, F)
         t2 = clock()
         nb = self._find_seam(F, buf)
@@ -408,8 +409,7 @@ class Stitcher:
         else:
             out = self.layout.to_model(buf, out)
         t6 = clock()
-        for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6),
-                           strict=True):
+        for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6), strict=True):
             self.timings[k] = b - a
         return out
 
@@ -425,8 +425,11 @@ class Stitcher:
         # FF part of the box (within FF's rect) and DF part (within the canvas).
         fx0, fy0, fx1, fy1 = self._ff_rect
         ax0, ay0, ax1, ay1 = max(x0, fx0), max(y0, fy0), min(x1, fx1), min(y1, fy1)
-        cv2.cvtColor(F[ay0 - fy0 : ay1 - fy0, ax0 - fx0 : ax1 - fx0], cv2.COLOR_BGR2GRAY,
-                     dst=gf[ay0 - y0 : ay1 - y0, ax0 - x0 : ax1 - x0])
+        cv2.cvtColor(
+            F[ay0 - fy0 : ay1 - fy0, ax0 - fx0 : ax1 - fx0],
+            cv2.COLOR_BGR2GRAY,
+            dst=gf[ay0 - y0 : ay1 - y0, ax0 - x0 : ax1 - x0],
+        )
         bx1, by1 = min(x1, Wi), min(y1, Hi)
         cv2.cvtColor(buf[y0:by1, x0:bx1], cv2.COLOR_BGR2GRAY, dst=gd[: by1 - y0, : bx1 - x0])
         hs, ws = self.seam_finder.shape

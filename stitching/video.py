@@ -198,9 +198,7 @@ def pick_encoder(preferred: str | None = None) -> str:
         except Exception:  # noqa: BLE001 - not an encoder here
             continue
         return name
-    raise RuntimeError(
-        f"no usable video encoder among {', '.join(names)} in this PyAV build"
-    )
+    raise RuntimeError(f"no usable video encoder among {', '.join(names)} in this PyAV build")
 
 
 class VideoWriter:

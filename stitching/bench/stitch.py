@@ -131,8 +131,12 @@ def measure(
             t_remap.append(t2 - t1)
             for s in STAGES:
                 stages[s] += st.timings[s]
-        run = (float(np.median(t_stitch)), float(np.median(t_cpu)), float(np.median(t_remap)),
-               stages)
+        run = (
+            float(np.median(t_stitch)),
+            float(np.median(t_cpu)),
+            float(np.median(t_remap)),
+            stages,
+        )
         row.runs_ms.append(1e3 * run[0])
         if best is None or run[0] < best[0]:
             best = run
@@ -164,7 +168,8 @@ def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tup
     head = (
         f"{'rig':18s} {'input':>9s} {'canvas':>9s} {'ms':>6s} {'cpu ms':>6s} {'fps':>6s} "
         f"{'remap':>6s} "
-        f"{'ratio':>5s}  " + " ".join(f"{s[:7]:>7s}" for s in STAGES)
+        f"{'ratio':>5s}  "
+        + " ".join(f"{s[:7]:>7s}" for s in STAGES)
         + f"  {'jit(t)':>6s} {'jit(0)':>6s} {'t/0':>5s}  ok"
     )
     print(head)
@@ -215,8 +220,17 @@ def main(args) -> int:
         pair = render_pair(rig, noise_sigma=args.noise, seed=1)
         frames = obstacle_frames(rig, args.frames, args.noise, seed=0)
         for size in sizes:
-            rows.append(measure(name, size, frames, (pair.ff, pair.df), args.calls,
-                                args.temporal_weight, args.repeat))
+            rows.append(
+                measure(
+                    name,
+                    size,
+                    frames,
+                    (pair.ff, pair.df),
+                    args.calls,
+                    args.temporal_weight,
+                    args.repeat,
+                )
+            )
     print_table(rows, args.calls, args.frames, args.repeat, load)
     return 0 if all(r.passes() for r in rows) else 1
 
@@ -225,15 +239,27 @@ def add_command(bench_subparsers) -> None:
     p = bench_subparsers.add_parser(
         "stitch", help="per-frame stitch speed (one core) and seam jitter"
     )
-    p.add_argument("--rig", action="append",
-                   help=f"rig to measure (repeatable, or 'all'; default {DEFAULT_RIG})")
-    p.add_argument("--size", action="append", help="input size WxH (repeatable; default "
-                   "640x480 and 1280x720)")
+    p.add_argument(
+        "--rig",
+        action="append",
+        help=f"rig to measure (repeatable, or 'all'; default {DEFAULT_RIG})",
+    )
+    p.add_argument(
+        "--size", action="append", help="input size WxH (repeatable; default 640x480 and 1280x720)"
+    )
     p.add_argument("--frames", type=int, default=60, help="frames of the obstacle sequence")
     p.add_argument("--calls", type=int, default=200, help="timed stitch calls per run")
-    p.add_argument("--repeat", type=int, default=3,
-                   help="timing runs per row; the best run's medians are reported (default 3)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="timing runs per row; the best run's medians are reported (default 3)",
+    )
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels")
-    p.add_argument("--temporal-weight", type=float, default=Stitcher.DEFAULT_TEMPORAL_WEIGHT,
-                   help="eq. 14 weight per working row (default %(default)s)")
+    p.add_argument(
+        "--temporal-weight",
+        type=float,
+        default=Stitcher.DEFAULT_TEMPORAL_WEIGHT,
+        help="eq. 14 weight per working row (default %(default)s)",
+    )
     p.set_defaults(func=main)
