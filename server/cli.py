@@ -9,6 +9,9 @@ from stitching import commands as stitching_commands
 from stitching.bench import align as bench_align
 from stitching.bench import stitch as bench_stitch
 
+from . import bench as bench_serve
+from . import serve as serve_command
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -23,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench_align.add_command(bench)
     bench_stitch.add_command(bench)
+    bench_serve.add_command(bench)
+    serve_command.add_command(sub)
     return parser
 
 

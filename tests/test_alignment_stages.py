@@ -41,7 +41,10 @@ def test_moving_dlt_is_local():
     rng = np.random.default_rng(2)
     H2 = H_TRUE.copy()
     H2[0, 2] += 25.0
-    left, right = rng.uniform([0, 0], [200, 480], (80, 2)), rng.uniform([440, 0], [640, 480], (80, 2))
+    left, right = (
+        rng.uniform([0, 0], [200, 480], (80, 2)),
+        rng.uniform([440, 0], [640, 480], (80, 2)),
+    )
     src = np.vstack([left, right])
     dst = np.vstack([apply_homography(H_TRUE, left), apply_homography(H2, right)])
     local = moving_dlt(src, dst, np.array([[100.0, 240.0], [540.0, 240.0]]), sigma=40, gamma=1e-6)

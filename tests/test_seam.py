@@ -29,7 +29,7 @@ def brute_force(cost: np.ndarray, runs: bool = True) -> float:
         choices = [(a, b) for a in range(rows) for b in range(rows)]
     else:
         choices = [(a, a) for a in range(rows)]  # the plain 3-neighbour DP's paths
-    run = {(a, b): cost[min(a, b) : max(a, b) + 1] .sum(axis=0) for a, b in choices}
+    run = {(a, b): cost[min(a, b) : max(a, b) + 1].sum(axis=0) for a, b in choices}
     best = np.inf
 
     def search(i: int, prev_exit: int | None, total: float) -> None:

@@ -79,8 +79,9 @@ def render(model: AlignmentModel, scene: np.ndarray, name: str) -> np.ndarray:
     ys, xs = np.mgrid[0:h, 0:w]
     pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
     canvas = mesh.map_points(pts).reshape(h, w, 2).astype(np.float32)
-    return cv2.remap(scene, canvas[..., 0], canvas[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(
+        scene, canvas[..., 0], canvas[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
 
 
 def noisy(image: np.ndarray, rng: np.random.Generator, sigma: float = 2.0, gain: float = 1.0):
@@ -144,8 +145,9 @@ def test_outside_the_band_the_frame_is_the_warped_images(model, pair):
     frame = st.stitch(*pair)
     keep = outside(st.band, frame.shape[:2])
     assert keep.mean() > 0.6  # the band is a small part of the frame
-    expected = np.where(st.seam_mask[..., None], model.warp("ff", pair[0]),
-                        model.warp("df", pair[1]))
+    expected = np.where(
+        st.seam_mask[..., None], model.warp("ff", pair[0]), model.warp("df", pair[1])
+    )
     np.testing.assert_array_equal(frame[keep], expected[keep])
     # Inside the band the blend stays close to both images (they agree in the overlap).
     x0, y0, x1, y1 = st.band

@@ -63,8 +63,9 @@ def test_pairing_stops_when_df_ends_early_and_applies_the_offset():
 def write_video(path, frames, fps=15):
     h, w = frames[0].shape[:2]
     with av.open(str(path), "w") as c:
-        s = c.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4",
-                         rate=Fraction(fps))
+        s = c.add_stream(
+            "libx264" if "libx264" in av.codecs_available else "mpeg4", rate=Fraction(fps)
+        )
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
         for i, im in enumerate(frames):
             f = av.VideoFrame.from_ndarray(im, format="bgr24")
@@ -114,8 +115,20 @@ def expected_size(model) -> tuple[int, int]:
 def test_stitch_command_round_trips_a_recording(recording, capsys):
     d, model = recording
     out = d / "fdf.mp4"
-    code = run(["stitch", "--ff", str(d / "ff.mp4"), "--df", str(d / "df.mp4"),
-                "--model", str(d / "model.npz"), "-o", str(out), "--quiet"])
+    code = run(
+        [
+            "stitch",
+            "--ff",
+            str(d / "ff.mp4"),
+            "--df",
+            str(d / "df.mp4"),
+            "--model",
+            str(d / "model.npz"),
+            "-o",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0
     assert "fps" in capsys.readouterr().out
     count, size = probe(out)
@@ -136,8 +149,20 @@ def test_stitch_command_round_trips_a_recording(recording, capsys):
 def test_a_stream_that_ends_early_leaves_a_playable_file(recording):
     d, model = recording
     out = d / "short.mp4"
-    code = run(["stitch", "--ff", str(d / "ff.mp4"), "--df", str(d / "df_short.mp4"),
-                "--model", str(d / "model.npz"), "-o", str(out), "--quiet"])
+    code = run(
+        [
+            "stitch",
+            "--ff",
+            str(d / "ff.mp4"),
+            "--df",
+            str(d / "df_short.mp4"),
+            "--model",
+            str(d / "model.npz"),
+            "-o",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0
     count, size = probe(out)
     assert 6 <= count <= 7 and size == expected_size(model)
@@ -156,8 +181,20 @@ def test_ctrl_c_leaves_a_playable_file(recording, monkeypatch, capsys):
         return real(self, ff, df, out)
 
     monkeypatch.setattr(stitching.Stitcher, "stitch", stitch)
-    code = run(["stitch", "--ff", str(d / "ff.mp4"), "--df", str(d / "df.mp4"),
-                "--model", str(d / "model.npz"), "-o", str(out), "--quiet"])
+    code = run(
+        [
+            "stitch",
+            "--ff",
+            str(d / "ff.mp4"),
+            "--df",
+            str(d / "df.mp4"),
+            "--model",
+            str(d / "model.npz"),
+            "-o",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 130
     assert "interrupted" in capsys.readouterr().err
     count, size = probe(out)
@@ -168,8 +205,20 @@ def test_a_model_for_another_frame_size_is_a_clear_error(recording, tmp_path, ca
     d, _ = recording
     other = synthetic_model(size=(256, 192))
     other.save(tmp_path / "other.npz")
-    code = run(["stitch", "--ff", str(d / "ff.mp4"), "--df", str(d / "df.mp4"),
-                "--model", str(tmp_path / "other.npz"), "-o", str(tmp_path / "x.mp4"), "--quiet"])
+    code = run(
+        [
+            "stitch",
+            "--ff",
+            str(d / "ff.mp4"),
+            "--df",
+            str(d / "df.mp4"),
+            "--model",
+            str(tmp_path / "other.npz"),
+            "-o",
+            str(tmp_path / "x.mp4"),
+            "--quiet",
+        ]
+    )
     assert code == 2
     assert "made for 256x192" in capsys.readouterr().err
 
@@ -189,22 +238,58 @@ def real_pair(tmp_path_factory):
 
 def test_images_align_on_the_first_frames_into_an_image_or_a_one_frame_mp4(real_pair, capsys):
     d = real_pair
-    assert run(["stitch", "--ff", str(d / "ff.png"), "--df", str(d / "df.png"),
-                "-o", str(d / "fdf.png")]) == 0
+    assert (
+        run(
+            [
+                "stitch",
+                "--ff",
+                str(d / "ff.png"),
+                "--df",
+                str(d / "df.png"),
+                "-o",
+                str(d / "fdf.png"),
+            ]
+        )
+        == 0
+    )
     image = cv2.imread(str(d / "fdf.png"))
     assert image is not None and image.shape[0] > 400 and image.shape[1] > 700
     assert "aligned on the first frames" in capsys.readouterr().err
-    assert run(["stitch", "--ff", str(d / "ff.png"), "--df", str(d / "df.png"),
-                "-o", str(d / "fdf.mp4"), "--quiet"]) == 0
+    assert (
+        run(
+            [
+                "stitch",
+                "--ff",
+                str(d / "ff.png"),
+                "--df",
+                str(d / "df.png"),
+                "-o",
+                str(d / "fdf.mp4"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     count, size = probe(d / "fdf.mp4")
-    assert count == 1 and size == (image.shape[1] + image.shape[1] % 2,
-                                   image.shape[0] + image.shape[0] % 2)
+    assert count == 1 and size == (
+        image.shape[1] + image.shape[1] % 2,
+        image.shape[0] + image.shape[0] % 2,
+    )
 
 
 def test_align_command_saves_the_model_and_a_report(real_pair, capsys):
     d = real_pair
-    code = run(["align", str(d / "ff.png"), str(d / "df.png"), "-o", str(d / "m.npz"),
-                "--report", str(d / "report.png")])
+    code = run(
+        [
+            "align",
+            str(d / "ff.png"),
+            str(d / "df.png"),
+            "-o",
+            str(d / "m.npz"),
+            "--report",
+            str(d / "report.png"),
+        ]
+    )
     assert code == 0
     out = capsys.readouterr().out
     assert "inliers" in out and "residual_px" in out
@@ -220,8 +305,9 @@ def test_align_command_reports_failure_with_exit_code_2(tmp_path, capsys):
     b = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)  # unrelated noise: no overlap
     cv2.imwrite(str(tmp_path / "a.png"), a)
     cv2.imwrite(str(tmp_path / "b.png"), b)
-    code = run(["align", str(tmp_path / "a.png"), str(tmp_path / "b.png"),
-                "-o", str(tmp_path / "m.npz")])
+    code = run(
+        ["align", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "-o", str(tmp_path / "m.npz")]
+    )
     assert code == 2
     assert capsys.readouterr().err.startswith("telestitch: ")
     assert not (tmp_path / "m.npz").exists()

@@ -1,0 +1,359 @@
+"""Alignment at start and on request: load the saved model from the state directory, else align
+on the first good frame pair; realignment jobs that run beside the stream (the old model serves
+until the new one is built and checked by the worker; a failed one keeps the old model and says
+why; a good one is saved).
+
+``stitching.align`` runs in a process of its own (niced), never on the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from .pairing import Pairer, describe_down
+from .worker import WorkerClient
+
+log = logging.getLogger(__name__)
+
+MODEL_FILE = "model.npz"
+MODEL_INFO = "model.json"
+RETRY_S = 5.0
+KEEP_JOBS = 50
+CHECK_TIMEOUT_S = 60.0
+
+JobState = Literal["queued", "running", "checking", "done", "failed"]
+
+
+def process_size(size: tuple[int, int], width: int) -> tuple[int, int]:
+    """(w, h) scaled to ``width`` (keeping the aspect, even height); ``width`` 0 keeps it."""
+    w, h = size
+    if not width or width == w:
+        return w, h
+    return width, max(2, int(round(h * width / w / 2)) * 2)
+
+
+def _nice() -> None:
+    with contextlib.suppress(OSError):
+        os.nice(5)  # behind the stream, yet not starved on a busy machine
+
+
+class AlignProcess:
+    """``stitching.align`` in a process of its own (niced, daemonic: it ends with the
+    service), started ahead of the first job so that a realignment does not wait for Python
+    to start and import OpenCV; restarted if it dies. ``run`` blocks: call it in a thread."""
+
+    def __init__(self) -> None:
+        self._ctx = mp.get_context("spawn")
+        self._proc: mp.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._lock = threading.Lock()
+
+    def _ensure(self) -> Connection:
+        if self._proc is None or not self._proc.is_alive() or self._conn is None:
+            if self._conn is not None:
+                self._conn.close()
+            parent, child = self._ctx.Pipe()
+            self._proc = self._ctx.Process(
+                target=_align_main, args=(child,), name="telestitch-align", daemon=True
+            )
+            self._proc.start()
+            child.close()
+            self._conn = parent
+        return self._conn
+
+    def warm(self) -> None:
+        with self._lock:
+            self._ensure()
+
+    def run(self, ff: np.ndarray, df: np.ndarray, width: int, path: str) -> dict[str, Any]:
+        with self._lock:
+            conn = self._ensure()
+            try:
+                conn.send((ff, df, width, path))
+                return conn.recv()
+            except (EOFError, OSError) as exc:
+                self._conn = None
+                code = self._proc.exitcode if self._proc is not None else None
+                return {"error": f"the alignment process died (exit code {code}): {exc}"}
+
+    def close(self) -> None:
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            with contextlib.suppress(Exception):
+                conn.send(None)
+            conn.close()
+        if proc is not None:
+            proc.join(timeout=1)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=2)
+
+
+def _align_main(conn: Connection) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
+    _nice()
+    import stitching  # noqa: F401 - imported ahead of the first job
+
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):
+            return
+        if job is None:
+            return
+        try:
+            result = align_and_save(*job)
+        except Exception as exc:  # a bug, not an AlignmentError: report it all the same
+            result = {"error": f"{type(exc).__name__}: {exc}"}
+        conn.send(result)
+
+
+def align_and_save(ff: np.ndarray, df: np.ndarray, width: int, path: str) -> dict[str, Any]:
+    """In the alignment process: resize to the processing size, align, save; the stats (or
+    ``{"error": AlignmentError text}``)."""
+    import cv2
+
+    import stitching
+
+    images = []
+    for image in (ff, df):
+        size = process_size((image.shape[1], image.shape[0]), width)
+        if size != (image.shape[1], image.shape[0]):
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        images.append(image)
+    try:
+        model = stitching.align(*images)
+    except stitching.AlignmentError as exc:
+        return {"error": str(exc)}
+    model.save(path)
+    return {
+        "stats": _jsonable(model.stats),
+        "canvas_size": list(model.canvas_size),
+        "image_size": {n: list(model.image_size(n)) for n in ("ff", "df")},
+    }
+
+
+def read_model_info(path: str) -> dict[str, Any]:
+    """Load a saved model (checks it is one) and describe it."""
+    import stitching
+
+    model = stitching.AlignmentModel.load(path)
+    return {
+        "stats": _jsonable(model.stats),
+        "canvas_size": list(model.canvas_size),
+        "image_size": {n: list(model.image_size(n)) for n in ("ff", "df")},
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=lambda o: getattr(o, "tolist", str)(o)))
+
+
+@dataclass
+class RealignJob:
+    id: str
+    initial: bool = False
+    state: JobState = "queued"
+    error: str | None = None
+    created: float = field(default_factory=time.time)
+    started: float | None = None
+    finished: float | None = None
+    stats: dict | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if self.finished and self.started:
+            d["seconds"] = round(self.finished - self.started, 3)
+        return d
+
+
+class AlignmentBusy(RuntimeError):
+    def __init__(self, job: RealignJob) -> None:
+        super().__init__(f"realignment {job.id} is {job.state}")
+        self.job = job
+
+
+class AlignmentManager:
+    def __init__(
+        self, state_dir: Path, pairer: Pairer, worker: WorkerClient, process_width: int
+    ) -> None:
+        self.state_dir = state_dir
+        self.pairer = pairer
+        self.worker = worker
+        self.process_width = process_width
+        self.jobs: OrderedDict[str, RealignJob] = OrderedDict()
+        self.current: dict[str, Any] | None = None
+        self.notice: str | None = None
+        self._aligner = AlignProcess()
+        self._active: RealignJob | None = None
+        self._tasks: set[asyncio.Task] = set()
+
+    @property
+    def model_path(self) -> Path:
+        return self.state_dir / MODEL_FILE
+
+    # -- start
+    async def start(self) -> None:
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        candidates = self.state_dir / "candidates"
+        candidates.mkdir(exist_ok=True)
+        for stale in candidates.glob("*.npz"):  # left by a service that was stopped mid-job
+            with contextlib.suppress(OSError):
+                stale.unlink()
+        self._spawn(self._startup())
+
+    def _spawn(self, coro) -> asyncio.Task:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    async def _startup(self) -> None:
+        # A realignment must not wait for a process to start and import OpenCV: start it now.
+        await asyncio.to_thread(self._aligner.warm)
+        if self.model_path.is_file() and await self._load_saved():
+            return
+        self.notice = "Aligning the cameras..."
+        while True:
+            pair = self.pairer.newest()
+            if not pair.complete:
+                await asyncio.sleep(0.2)
+                continue
+            try:
+                job = self.realign(initial=True)
+            except AlignmentBusy as busy:
+                job = busy.job
+            await self._wait(job)
+            if self.current is not None:
+                self.notice = None
+                return
+            self.notice = f"Alignment failed: {job.error} Retrying..."
+            await asyncio.sleep(RETRY_S)
+
+    async def _wait(self, job: RealignJob) -> None:
+        while job.state not in ("done", "failed"):
+            await asyncio.sleep(0.05)
+
+    async def _load_saved(self) -> bool:
+        path = str(self.model_path)
+        try:
+            info = await asyncio.to_thread(read_model_info, path)
+        except Exception as exc:
+            log.warning("the saved model %s is not usable (%s): aligning anew", path, exc)
+            return False
+        meta = {}
+        with contextlib.suppress(OSError, ValueError):
+            meta = json.loads((self.state_dir / MODEL_INFO).read_text())
+        model_id = str(meta.get("id") or f"saved-{int(self.model_path.stat().st_mtime)}")
+        report = await asyncio.wrap_future(self.worker.load_model(model_id, path))
+        if not report.get("ok"):
+            log.warning("the saved model %s was refused: %s", path, report.get("error"))
+            return False
+        self.current = {
+            "id": model_id,
+            "source": "saved",
+            "path": path,
+            "since": time.time(),
+            "created": meta.get("created"),
+            **info,
+        }
+        log.info("loaded the saved alignment model %s from %s", model_id, path)
+        return True
+
+    # -- realignment
+    def realign(self, initial: bool = False) -> RealignJob:
+        """Start a realignment job (``AlignmentBusy`` while one runs)."""
+        if self._active is not None and self._active.state not in ("done", "failed"):
+            raise AlignmentBusy(self._active)
+        job = RealignJob(uuid.uuid4().hex[:12], initial=initial)
+        self.jobs[job.id] = job
+        while len(self.jobs) > KEEP_JOBS:
+            self.jobs.popitem(last=False)
+        self._active = job
+        self._spawn(self._run(job))
+        return job
+
+    def _fail(self, job: RealignJob, error: str) -> None:
+        job.state, job.error, job.finished = "failed", error, time.time()
+        log.warning("realignment %s failed: %s", job.id, error)
+
+    async def _run(self, job: RealignJob) -> None:
+        job.started = time.time()
+        pair = self.pairer.newest()
+        if not pair.complete:
+            downs = [
+                describe_down(self.pairer.feeds[n], time.time(), self.pairer.stale_after_s)
+                for n in pair.missing
+            ]
+            return self._fail(job, "both cameras must be live to align: " + "; ".join(downs))
+        job.state = "running"
+        candidate = self.state_dir / "candidates" / f"{job.id}.npz"
+        result = await asyncio.to_thread(
+            self._aligner.run, pair.ff.image, pair.df.image, self.process_width, str(candidate)
+        )
+        if "error" in result:
+            return self._fail(job, result["error"])
+        job.stats = result["stats"]
+        job.state = "checking"
+        try:
+            report = await asyncio.wait_for(
+                asyncio.wrap_future(self.worker.load_model(job.id, str(candidate))),
+                CHECK_TIMEOUT_S,
+            )
+        except TimeoutError:
+            report = {"ok": False, "error": "the stitching worker did not load it in time"}
+        if not report.get("ok"):
+            with contextlib.suppress(OSError):
+                candidate.unlink()
+            return self._fail(job, f"the new model was refused: {report.get('error')}")
+        await asyncio.to_thread(self._save, job, candidate)
+        self.current = {
+            "id": job.id,
+            "source": "aligned",
+            "path": str(self.model_path),
+            "since": time.time(),
+            "created": job.started,
+            **result,
+        }
+        job.state, job.finished = "done", time.time()
+        log.info("realignment %s done in %.2f s", job.id, job.finished - job.started)
+
+    def _save(self, job: RealignJob, candidate: Path) -> None:
+        tmp = self.model_path.with_suffix(".tmp")
+        shutil.copyfile(candidate, tmp)
+        os.replace(tmp, self.model_path)
+        self.worker.set_model_path(job.id, str(self.model_path))
+        info = {"id": job.id, "created": job.started, "stats": job.stats}
+        (self.state_dir / MODEL_INFO).write_text(json.dumps(info, indent=1))
+        with contextlib.suppress(OSError):
+            candidate.unlink()
+
+    async def close(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.to_thread(self._aligner.close)
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "model": self.current,
+            "notice": self.notice,
+            "job": None if self._active is None else self._active.as_dict(),
+        }

@@ -1,0 +1,175 @@
+"""The FastAPI application: REST, signalling, metrics and the static pages of ``web/``."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import AsyncIterator, Sequence
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import cv2
+from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+
+from .alignment import AlignmentBusy
+from .metrics import CONTENT_TYPE, Metrics
+from .service import Service
+from .settings import Settings
+from .webrtc import OfferError
+
+log = logging.getLogger(__name__)
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+class Offer(BaseModel):
+    sdp: str = Field(description="The browser's SDP offer")
+    type: str = Field("offer", description="Must be 'offer'")
+
+
+class Answer(BaseModel):
+    sdp: str
+    type: str
+    viewer: str
+
+
+class JobRef(BaseModel):
+    id: str
+    state: str
+    url: str
+
+
+def web_dir(settings: Settings) -> Path | None:
+    d = settings.web_dir or WEB_DIR
+    return d if d.is_dir() else None
+
+
+def create_app(
+    settings: Settings, service: Service | None = None, routers: Sequence[APIRouter] = ()
+) -> FastAPI:
+    """The app; its lifespan starts and stops the service (cameras, worker, alignment).
+    ``routers`` (e.g. the control websocket, more pages) are included before the static
+    files of ``web/``, which take every path left."""
+    svc = service or Service(settings)
+    metrics = Metrics(svc)
+    svc.metrics = metrics
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await svc.start()
+        try:
+            yield
+        finally:
+            await svc.stop()
+
+    app = FastAPI(
+        title="telestitch",
+        description="One live FDF video from a robot's forward wide-angle and downward fisheye "
+        "cameras, over WebRTC.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    app.state.service = svc
+    app.state.settings = settings
+
+    @app.get("/api/status", summary="Cameras, stitching, viewers, model, uptime")
+    async def status() -> dict[str, Any]:
+        return svc.status()
+
+    @app.get("/api/health", summary="200 while frames are being produced, else 503")
+    async def health() -> JSONResponse:
+        ok, problems = svc.health()
+        return JSONResponse({"ok": ok, "problems": problems}, status_code=200 if ok else 503)
+
+    @app.get("/api/clock", summary="Server time in ms (the page's latency probe syncs on it)")
+    async def clock() -> dict[str, float]:
+        return {"ms": time.time() * 1000.0}
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    async def prometheus() -> Response:
+        return Response(metrics.render(), media_type=CONTENT_TYPE)
+
+    @app.get(
+        "/api/snapshot.jpg",
+        summary="The newest FDF frame as JPEG",
+        response_class=Response,
+        responses={200: {"content": {"image/jpeg": {}}}, 503: {"description": "no frame yet"}},
+    )
+    async def snapshot() -> Response:
+        frame = svc.hub.latest
+        if frame is None:
+            raise HTTPException(503, "no frame has been stitched yet")
+
+        def encode() -> bytes:
+            ok, data = cv2.imencode(".jpg", frame.bgr(), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            return data.tobytes()
+
+        data = await asyncio.to_thread(encode)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+    @app.post(
+        "/api/realign",
+        status_code=202,
+        summary="Re-estimate the alignment from live frames (202 + job id)",
+        response_model=JobRef,
+        responses={409: {"description": "a realignment is running"}},
+    )
+    async def realign() -> JobRef:
+        try:
+            job = svc.alignment.realign()
+        except AlignmentBusy as busy:
+            raise HTTPException(
+                409, {"reason": str(busy), "id": busy.job.id, "url": f"/api/realign/{busy.job.id}"}
+            ) from None
+        return JobRef(id=job.id, state=job.state, url=f"/api/realign/{job.id}")
+
+    @app.get("/api/realign/{job_id}", summary="A realignment job's state")
+    async def realign_state(job_id: str) -> dict[str, Any]:
+        job = svc.alignment.jobs.get(job_id)
+        if job is None:
+            raise HTTPException(404, f"no realignment job {job_id!r}")
+        return job.as_dict()
+
+    @app.get("/api/webrtc/config", summary="The ICE (STUN/TURN) servers the page should use")
+    async def webrtc_config() -> dict[str, Any]:
+        return {"iceServers": [s.model_dump(exclude_none=True) for s in settings.ice_servers]}
+
+    @app.post(
+        "/api/webrtc/offer",
+        summary="WebRTC signalling: the browser's SDP offer in, the answer out",
+        response_model=Answer,
+        responses={400: {"description": "malformed offer (the reason is given)"}},
+    )
+    async def offer(request: Request) -> Answer:
+        body = await request.body()
+        try:
+            data = json.loads(body)
+        except (ValueError, UnicodeDecodeError):
+            raise HTTPException(400, "the body must be JSON with sdp and type") from None
+        if not isinstance(data, dict):
+            raise HTTPException(400, "the body must be a JSON object with sdp and type")
+        try:
+            answer = await svc.webrtc.answer(data.get("sdp"), data.get("type", "offer"))
+        except OfferError as exc:
+            raise HTTPException(400, str(exc)) from None
+        return Answer(**answer)
+
+    for router in routers:
+        app.include_router(router)
+
+    static = web_dir(settings)
+    if static is not None:
+        app.mount("/", StaticFiles(directory=static, html=True), name="web")
+    else:
+
+        @app.get("/", include_in_schema=False)
+        async def root() -> RedirectResponse:
+            return RedirectResponse("/docs")
+
+    return app

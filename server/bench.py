@@ -1,0 +1,489 @@
+"""``telestitch bench serve``: the live service under load, measured end to end.
+
+Two 1280x720 30 fps camera clips (the demo rig rendered along a path, H.264, looping file
+sources paced in real time) feed the service in its own process; one headless Chromium viewer
+plays the FDF video over WebRTC with the latency probe on. Printed: the frame rate the browser
+presents (per second, from requestVideoFrameCallback), capture-to-display latency p50 / p95,
+the CPU share of the service and of the browser, and a ``POST /api/realign`` during the run
+(fps throughout, time until the new model is in use). ``--soak 600`` then keeps streaming for
+ten minutes and reports the service's memory (RSS) growth after a warm-up.
+
+Targets (issue 4): 30 fps sustained (see SUSTAINED_MEAN),
+latency p95 <= 80 ms on loopback, >= 25 fps throughout a realignment with the new model in use
+within 3 s, RSS growth <= 20 MB over the soak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-features=WebRtcHideLocalIpsWithMdns",
+    "--autoplay-policy=no-user-gesture-required",
+    "--allow-loopback-in-peer-connection",
+]
+TARGET_FPS = 30.0
+#: "30 fps sustained": outside the realignment window, the mean presented rate is at least
+#: 29.5 fps and no whole second shows fewer than 28 frames (1 s bins of a 30 fps stream
+#: carry 29-31 frames as frames straddle the bin edges).
+SUSTAINED_MEAN = 29.5
+SUSTAINED_MIN_SECOND = 28
+TARGET_P95_MS = 80.0
+REALIGN_MIN_FPS = 25.0
+REALIGN_MAX_S = 3.0
+SOAK_MAX_GROWTH_MB = 20.0
+#: The clips' path: (duration s, heading rad at the end) legs, still at first (where the
+#: service aligns) and again where the realignment is asked for.
+CLIP_LEGS = ((3.0, 0.0), (2.0, 0.3), (1.5, 0.3), (2.5, -0.1), (1.0, 0.0))
+HZ = os.sysconf("SC_CLK_TCK")
+
+
+def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "serve",
+        help="the live service end to end: fps, latency, CPU, realign, soak",
+        description=__doc__.split("\n\n")[1] if __doc__ else None,
+    )
+    p.add_argument("--seconds", type=float, default=30.0, help="measured streaming time")
+    p.add_argument("--realign-at", type=float, default=10.0, help="s into the run (<0: never)")
+    p.add_argument("--soak", type=float, default=0.0, help="then stream this long (s) for RSS")
+    p.add_argument("--size", default="1280x720", help="camera size WxH")
+    p.add_argument("--fps", type=int, default=30, help="camera frame rate")
+    p.add_argument("--work-dir", default="out/bench-serve", help="clips, state, logs")
+    p.add_argument("--chromium", default=CHROMIUM)
+    p.add_argument(
+        "--jitter-ms", type=float, default=0.0, help="the page's jitter buffer target (ms)"
+    )
+    p.add_argument("--json", help="also write the results to this JSON file")
+    p.set_defaults(func=run)
+    return p
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _heading(t: float) -> float:
+    t %= sum(d for d, _ in CLIP_LEGS)
+    h = 0.0
+    for duration, h1 in CLIP_LEGS:
+        if t <= duration:
+            return h + (h1 - h) * (0.5 - 0.5 * math.cos(math.pi * t / duration))
+        t -= duration
+        h = h1
+    return h
+
+
+def _letterbox(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` scaled to fit ``size`` (keeping its aspect) on black."""
+    import cv2
+
+    w, h = size
+    scale = min(w / image.shape[1], h / image.shape[0])
+    iw, ih = int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale))
+    out = np.zeros((h, w, 3), np.uint8)
+    x0, y0 = (w - iw) // 2, (h - ih) // 2
+    out[y0 : y0 + ih, x0 : x0 + iw] = cv2.resize(image, (iw, ih), interpolation=cv2.INTER_LINEAR)
+    return out
+
+
+def make_clips(work: Path, size: tuple[int, int], fps: int) -> dict[str, Path]:
+    """The FF and DF clips (cached in ``work``)."""
+    import av
+
+    from stitching.scenes import RIGS, Pose, Renderer
+
+    meta = {"size": list(size), "fps": fps, "legs": CLIP_LEGS, "rig": "pano_level", "v": 1}
+    paths = {n: work / f"camera_{n}.mp4" for n in ("ff", "df")}
+    stamp = work / "clips.json"
+    fresh = stamp.is_file() and all(p.is_file() for p in paths.values())
+    if fresh and json.loads(stamp.read_text()) == json.loads(json.dumps(meta)):
+        return paths
+    print(f"bench serve: rendering two {size[0]}x{size[1]} clips of the demo rig...", flush=True)
+    renderer = Renderer(RIGS["pano_level"])
+    n = int(round(sum(d for d, _ in CLIP_LEGS) * fps))
+    outs, streams = {}, {}
+    for name, path in paths.items():
+        outs[name] = av.open(str(path), "w")
+        s = outs[name].add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = size[0], size[1], "yuv420p"
+        s.options = {"preset": "veryfast", "crf": "20", "g": str(fps)}
+        s.time_base = Fraction(1, fps)
+        streams[name] = s
+    try:
+        for i in range(n):
+            views = renderer.render(Pose(heading=_heading(i / fps)))
+            for name, image in zip(("ff", "df"), views, strict=True):
+                frame = av.VideoFrame.from_ndarray(_letterbox(image, size), format="bgr24")
+                frame.pts = i
+                for packet in streams[name].encode(frame):
+                    outs[name].mux(packet)
+        for name in paths:
+            for packet in streams[name].encode():
+                outs[name].mux(packet)
+    finally:
+        for out in outs.values():
+            out.close()
+    stamp.write_text(json.dumps(meta))
+    return paths
+
+
+# --------------------------------------------------------------------------- processes
+
+
+def _stat(pid: int) -> list[str] | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def process_tree(root: int) -> list[int]:
+    parents: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (st := _stat(int(entry))) is not None:
+            parents.setdefault(int(st[1]), []).append(int(entry))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo += parents.get(pid, [])
+    return out
+
+
+def cpu_seconds(pids: list[int]) -> dict[int, float]:
+    out = {}
+    for pid in pids:
+        st = _stat(pid)
+        if st is not None:
+            out[pid] = (int(st[11]) + int(st[12])) / HZ
+    return out
+
+
+def rss_mb(pids: list[int]) -> float:
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        total += int(line.split()[1])
+        except OSError:
+            pass
+    return total / 1024.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    def __init__(self, work: Path, clips: dict[str, Path], fps: int) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        state = work / "state"
+        if state.exists():
+            for p in sorted(state.rglob("*"), reverse=True):
+                p.unlink() if p.is_file() else p.rmdir()
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TELESTITCH_")}
+        env.update(
+            TELESTITCH_FF=f"file:{clips['ff']}",
+            TELESTITCH_DF=f"file:{clips['df']}",
+            TELESTITCH_FPS=str(fps),
+            TELESTITCH_STATE_DIR=str(state),
+            TELESTITCH_LATENCY_PROBE="1",
+            TELESTITCH_ICE_HOST_ADDRESSES='["127.0.0.1"]',
+            TELESTITCH_LOG_LEVEL="warning",
+        )
+        self.log = open(work / "server.log", "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server", "--host", "127.0.0.1", "--port", str(self.port)],
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
+        import httpx
+
+        self.http = httpx.Client(base_url=self.url, timeout=20)
+
+    def get(self, path: str) -> Any:
+        return self.http.get(path).json()
+
+    def wait(self, check, timeout: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the service exited ({self.proc.returncode}); see its log")
+            try:
+                if value := check():
+                    return value
+            except Exception:  # not up yet
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"timed out waiting for {what}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self.http.close()
+        self.log.close()
+
+
+# --------------------------------------------------------------------------- measuring
+
+
+def per_second_fps(times_ms: list[float], t0: float, t1: float) -> list[int]:
+    """Frames presented in each whole second of [t0, t1) (wall-clock ms)."""
+    arr = np.asarray(times_ms)
+    edges = np.arange(t0, t1 + 1, 1000.0)
+    if len(edges) < 2:
+        return []
+    return np.histogram(arr, bins=edges)[0].astype(int).tolist()
+
+
+def pct(values: list[float], p: float) -> float | None:
+    return float(np.percentile(values, p)) if values else None
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        print("bench serve needs playwright (pip install 'telestitch[test]')", file=sys.stderr)
+        return 2
+    if not Path(args.chromium).exists():
+        print(f"bench serve needs Chromium at {args.chromium} (apt-get install chromium)")
+        return 2
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    work = Path(args.work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    clips = make_clips(work, (w, h), args.fps)
+    service = Service(work, clips, args.fps)
+    results: dict[str, Any] = {"size": [w, h], "fps_in": args.fps, "cores": os.cpu_count()}
+    try:
+        service.wait(lambda: service.http.get("/api/health").status_code == 200, 120, "health")
+        service.wait(lambda: service.get("/api/status")["model"], 120, "the initial alignment")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path=args.chromium, headless=True, args=CHROMIUM_FLAGS
+            )
+            try:
+                results.update(_measure(args, service, browser))
+            finally:
+                browser.close()
+    finally:
+        service.stop()
+    _report(results)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+def _measure(args, service: Service, browser) -> dict[str, Any]:
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(service.url + f"/?probe=1&jitter={args.jitter_ms:g}")
+    service.wait(
+        lambda: page.evaluate("window.telestitch && window.telestitch.stream.frames > 30"),
+        60,
+        "the video in the browser",
+    )
+    time.sleep(3.0)  # warm-up
+    server_pids = process_tree(service.proc.pid)
+    browser_pids = [
+        p for p in process_tree(os.getpid()) if p != os.getpid() and p not in server_pids
+    ]
+    cpu0 = cpu_seconds(server_pids + browser_pids)
+    status0 = service.get("/api/status")
+    t0 = time.time() * 1000
+    realign: dict[str, Any] = {}
+    job = None
+    end = time.monotonic() + args.seconds
+    start = time.monotonic()
+
+    def watch_realign() -> None:
+        if job is None or "in_use_s" in realign:
+            return
+        if service.get("/api/status")["stitch"]["model_id"] == job.get("id"):
+            realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
+            return
+        state = service.get(job["url"]) if "url" in job else {"state": "failed"}
+        if state.get("state") == "failed":
+            realign["in_use_s"] = None
+            realign["error"] = state.get("error") or f"HTTP {realign['http']}: {job}"
+
+    while time.monotonic() < end:
+        now = time.monotonic() - start
+        if job is None and 0 <= args.realign_at <= now:
+            posted = time.time()
+            r = service.http.post("/api/realign")
+            job = r.json()
+            realign.update(id=job.get("id"), posted_ms=posted * 1000, http=r.status_code)
+        watch_realign()
+        time.sleep(0.05)
+    t1 = time.time() * 1000
+    cpu1 = cpu_seconds(server_pids + browser_pids)
+    status1 = service.get("/api/status")
+    deadline = time.monotonic() + 30
+    while job is not None and "in_use_s" not in realign and time.monotonic() < deadline:
+        watch_realign()  # a realignment still running at the end of the window
+        time.sleep(0.05)
+    wall = (t1 - t0) / 1000
+    frames = page.evaluate("window.telestitch.stream.frameTimes")
+    lat = page.evaluate("window.telestitch.probe.all")
+    probe_path = page.evaluate(
+        "window.telestitch.probe.webcodecs === false ? 'canvas' : 'webcodecs'"
+    )
+    fps = per_second_fps(frames, t0, t1)
+    lat_ms = [ms for shown, ms in lat if t0 <= shown <= t1]
+    used = {p: cpu1.get(p, cpu0[p]) - cpu0[p] for p in cpu0}
+    ncpu = os.cpu_count() or 1
+    out: dict[str, Any] = {
+        "seconds": round(wall, 1),
+        "fps_per_second": fps,
+        "fps_mean": round(len([t for t in frames if t0 <= t < t1]) / wall, 2),
+        "fps_min": min(fps) if fps else 0,
+        "latency_p50_ms": pct(lat_ms, 50),
+        "latency_p95_ms": pct(lat_ms, 95),
+        "latency_samples": len(lat_ms),
+        "latency_read_by": probe_path,
+        "server_fps": round((status1["stitch"]["frames"] - status0["stitch"]["frames"]) / wall, 2),
+        "stitch_ms_p50": status1["stitch"]["ms_p50"],
+        "stitch_ms_p95": status1["stitch"]["ms_p95"],
+        "pipeline_ms_p50": status1["latency"]["pipeline_ms_p50"],
+        "pipeline_ms_p95": status1["latency"]["pipeline_ms_p95"],
+        "cpu_service_pct": round(sum(used[p] for p in server_pids if p in used) / wall * 100, 1),
+        "cpu_browser_pct": round(sum(used[p] for p in browser_pids if p in used) / wall * 100, 1),
+        "output_size": status1["output"]["size"],
+        "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
+    }
+    out["cpu_share_pct"] = round((out["cpu_service_pct"] + out["cpu_browser_pct"]) / ncpu, 1)
+    out["fps_outside_realign"] = fps
+    if realign:
+        realign.setdefault("in_use_s", None)
+        posted = realign["posted_ms"]
+        done = posted + 1000 * (realign.get("in_use_s") or 0)
+        w_end = max(done, posted + 1000) + 2000
+        window = per_second_fps(frames, posted, w_end)
+        # Whole seconds before the realignment and after its window, for "sustained".
+        before = per_second_fps(frames, t0, t0 + 1000 * int((posted - t0) // 1000))
+        after = per_second_fps(frames, w_end, w_end + 1000 * int((t1 - w_end) // 1000))
+        out["fps_outside_realign"] = before + after
+        realign["fps_min_during"] = min(window) if window else 0
+        realign["fps_during"] = window
+        realign.pop("posted_ms")
+        out["realign"] = realign
+    if args.soak > 0:
+        out["soak"] = _soak(args.soak, service, page, server_pids)
+    return out
+
+
+def _soak(seconds: float, service: Service, page, pids: list[int]) -> dict[str, Any]:
+    warmup = min(120.0, max(30.0, seconds * 0.1))
+    samples: list[tuple[float, float]] = []
+    start = time.monotonic()
+    print(f"bench serve: soak for {seconds:.0f} s (warm-up {warmup:.0f} s)...", flush=True)
+    while (t := time.monotonic() - start) < seconds:
+        pids = process_tree(service.proc.pid)
+        samples.append((t, rss_mb(pids)))
+        time.sleep(5.0)
+    frames = page.evaluate("window.telestitch.stream.frames")
+    after = [m for t, m in samples if t >= warmup]
+    base = float(np.median(after[: max(1, len(after) // 10)])) if after else 0.0
+    tail = float(np.median(after[-max(1, len(after) // 10) :])) if after else 0.0
+    return {
+        "seconds": seconds,
+        "warmup_s": warmup,
+        "rss_mb_start": round(samples[0][1], 1) if samples else None,
+        "rss_mb_after_warmup": round(base, 1),
+        "rss_mb_end": round(tail, 1),
+        "rss_growth_mb": round(tail - base, 1),
+        "rss_mb_max": round(max(m for _, m in samples), 1) if samples else None,
+        "browser_frames": frames,
+        "stitch_fps_end": service.get("/api/status")["stitch"]["fps"],
+    }
+
+
+def _verdict(ok: bool | None) -> str:
+    return "n/a" if ok is None else ("PASS" if ok else "FAIL")
+
+
+def _report(r: dict[str, Any]) -> None:
+    p = print
+    p(
+        f"\nbench serve: {r['size'][0]}x{r['size'][1]} cameras at {r['fps_in']} fps, "
+        f"one Chromium viewer, {r['cores']} cores, {r['seconds']} s measured"
+    )
+    p(f"  FDF video              {r['output_size'][0]}x{r['output_size'][1]}")
+    out = r["fps_outside_realign"]
+    mean_out = sum(out) / len(out) if out else 0.0
+    ok = bool(out) and mean_out >= SUSTAINED_MEAN and min(out) >= SUSTAINED_MIN_SECOND
+    p(
+        f"  browser fps            mean {r['fps_mean']:.1f} (lowest second {r['fps_min']}); "
+        f"outside the realignment mean {mean_out:.1f}, lowest second "
+        f"{min(out) if out else '-'}  [{_verdict(ok)} {TARGET_FPS:.0f} fps sustained]"
+    )
+    p(f"  per second             {r['fps_per_second']}")
+    p(
+        f"  service stitched fps   {r['server_fps']:.1f} (cameras {r['camera_fps']}), "
+        f"worker ms p50 {r['stitch_ms_p50']} p95 {r['stitch_ms_p95']}"
+    )
+    l50, l95 = r["latency_p50_ms"], r["latency_p95_ms"]
+    if l50 is not None:
+        p(
+            f"  capture-to-display     p50 {l50:.1f} ms, p95 {l95:.1f} ms over "
+            f"{r['latency_samples']} frames  [{_verdict(l95 <= TARGET_P95_MS)} p95 <= "
+            f"{TARGET_P95_MS:.0f} ms]"
+        )
+    p(f"  capture-to-encoder     p50 {r['pipeline_ms_p50']} ms, p95 {r['pipeline_ms_p95']} ms")
+    p(
+        f"  CPU                    service {r['cpu_service_pct']}% + browser "
+        f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"
+    )
+    ra = r.get("realign")
+    if ra:
+        in_use = ra.get("in_use_s")
+        ok = in_use is not None and in_use <= REALIGN_MAX_S
+        p(
+            f"  realign                HTTP {ra['http']}, new model in use after "
+            f"{'never' if in_use is None else f'{in_use:.2f} s'}  [{_verdict(ok)} <= "
+            f"{REALIGN_MAX_S:.0f} s]{'  error: ' + ra['error'] if ra.get('error') else ''}"
+        )
+        p(
+            f"  fps during realign     lowest second {ra['fps_min_during']} {ra['fps_during']}  "
+            f"[{_verdict(ra['fps_min_during'] >= REALIGN_MIN_FPS)} >= {REALIGN_MIN_FPS:.0f}]"
+        )
+    s = r.get("soak")
+    if s:
+        p(
+            f"  soak {s['seconds']:.0f} s              RSS {s['rss_mb_start']} MB at start, "
+            f"{s['rss_mb_after_warmup']} MB after {s['warmup_s']:.0f} s warm-up, "
+            f"{s['rss_mb_end']} MB at the end: growth {s['rss_growth_mb']} MB  "
+            f"[{_verdict(s['rss_growth_mb'] <= SOAK_MAX_GROWTH_MB)} <= {SOAK_MAX_GROWTH_MB:.0f}]"
+        )

@@ -1,0 +1,65 @@
+"""``telestitch serve [--config FILE] [--host HOST] [--port PORT]``: run the live service."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import socket
+import sys
+
+from .settings import Settings, SettingsError, load_settings
+
+
+def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "serve",
+        help="run the live service (WebRTC video, REST); the embedded demo by default",
+        description="Run the live service. Settings come from TELESTITCH_* environment "
+        "variables, an optional TOML/JSON config file and these options.",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML or JSON settings file")
+    p.add_argument("--host", help="address to listen on (default 0.0.0.0)")
+    p.add_argument("--port", type=int, help="HTTP port (default 8080)")
+    p.set_defaults(func=run)
+    return p
+
+
+def urls(settings: Settings) -> list[str]:
+    """The addresses to open the page at."""
+    host, port = settings.host, settings.port
+    if host in ("0.0.0.0", "::", ""):
+        names = ["127.0.0.1"]
+        with contextlib.suppress(OSError):
+            names.append(socket.gethostname())
+        return [f"http://{n}:{port}/" for n in names]
+    if ":" in host:
+        host = f"[{host}]"
+    return [f"http://{host}:{port}/"]
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        settings = load_settings(args.config, host=args.host, port=args.port)
+    except SettingsError as exc:
+        print(f"telestitch serve: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    import uvicorn
+
+    from .app import create_app
+
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False
+    )
+    server = uvicorn.Server(config)
+    cams = f"FF {settings.ff}, DF {settings.df}"
+    print(f"telestitch: {cams}; open {' or '.join(urls(settings))}", flush=True)
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl+C after its graceful shutdown
+        return 130
+    return 0

@@ -1,0 +1,163 @@
+"""The live service: cameras -> pairing -> stitching worker -> newest frame -> WebRTC viewers,
+with alignment at start and on request. Owned by the FastAPI app's lifespan."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any
+
+from .alignment import AlignmentManager
+from .pairing import Pairer
+from .settings import Settings
+from .sources import CameraFeed, FrameBus, PoseProvider, Source, make_sources
+from .webrtc import FrameHub, WebRTCServer
+from .worker import OutputFrame, WorkerClient
+
+log = logging.getLogger(__name__)
+
+#: /api/health fails when no frame was produced for this long.
+HEALTH_MAX_FRAME_AGE_S = 5.0
+
+
+class Service:
+    def __init__(self, settings: Settings, pose: PoseProvider | None = None) -> None:
+        self.settings = settings
+        self.started = time.time()
+        self.bus = FrameBus()
+        self.feeds: dict[str, CameraFeed]
+        self.sources: list[Source]
+        self.feeds, self.sources = make_sources(settings, self.bus, pose)
+        self.pairer = Pairer(self.feeds, settings.stale_after_s)
+        self.hub = FrameHub()
+        self.worker = WorkerClient(
+            self.pairer,
+            self.bus,
+            self._from_worker,
+            output_max=(settings.output_max_width, settings.output_max_height),
+            process_width=settings.process_width,
+            latency_probe=settings.latency_probe,
+            notice=lambda: self.alignment.notice if self.alignment.current is None else None,
+            pair_window_s=1.2 / settings.fps,
+        )
+        self.alignment = AlignmentManager(
+            settings.state_dir, self.pairer, self.worker, settings.process_width
+        )
+        self.webrtc = WebRTCServer(settings, self.hub, on_frame=self._sent)
+        self.pipeline_ms: deque[float] = deque(maxlen=600)
+        self.metrics: Any = None  # set by the app (server.metrics.Metrics)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._pub_lock = threading.Lock()
+        self._pending: OutputFrame | None = None
+        self._scheduled = False
+
+    # -- frames from the feeder thread to the event loop (newest wins)
+    def _from_worker(self, frame: OutputFrame) -> None:
+        if self.metrics is not None:
+            self.metrics.observe_stitch(frame)
+        loop = self.loop
+        if loop is None:
+            return
+        with self._pub_lock:
+            self._pending = frame
+            if self._scheduled:
+                return
+            self._scheduled = True
+        with contextlib.suppress(RuntimeError):  # the loop is closed
+            loop.call_soon_threadsafe(self._deliver)
+
+    def _deliver(self) -> None:
+        with self._pub_lock:
+            frame, self._pending, self._scheduled = self._pending, None, False
+        if frame is not None:
+            self.hub.publish(frame)
+
+    def _sent(self, frame: OutputFrame) -> None:
+        if frame.captured is not None:
+            ms = (time.time() - frame.captured) * 1000.0
+            self.pipeline_ms.append(ms)
+            if self.metrics is not None:
+                self.metrics.pipeline.observe(ms / 1000.0)
+
+    # -- life
+    async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.settings.state_dir.mkdir(parents=True, exist_ok=True)
+        for source in self.sources:
+            source.start()
+        self.worker.start()
+        self.webrtc.start()
+        await self.alignment.start()
+        log.info("telestitch: cameras ff=%s df=%s", self.settings.ff, self.settings.df)
+
+    async def stop(self) -> None:
+        await self.webrtc.close()
+        await self.alignment.close()
+        for source in self.sources:
+            source.stop()
+        await asyncio.to_thread(self._join)
+
+    def _join(self) -> None:
+        self.worker.stop()
+        for source in self.sources:
+            source.join(timeout=5)
+
+    # -- state
+    def health(self) -> tuple[bool, list[str]]:
+        problems = []
+        w = self.worker.status()
+        if not w["alive"]:
+            problems.append("the stitching worker is not running")
+        latest = self.hub.latest
+        age = None if latest is None else time.time() - latest.published
+        if age is None and time.time() - self.started > 30:
+            problems.append("no frame was stitched yet")
+        elif age is not None and age > HEALTH_MAX_FRAME_AGE_S:
+            problems.append(f"no frame for {age:.1f} s")
+        return not problems, problems
+
+    def status(self) -> dict[str, Any]:
+        w = self.worker.status()
+        latest = self.hub.latest
+        ms = sorted(self.pipeline_ms)
+
+        def pct(p: float) -> float | None:
+            return round(ms[min(len(ms) - 1, int(p * len(ms)))], 1) if ms else None
+
+        a = self.alignment.status()
+        return {
+            "uptime_s": round(time.time() - self.started, 1),
+            "cameras": {n: f.status() for n, f in self.feeds.items()},
+            "stitch": {
+                "fps": w["fps"],
+                "ms_p50": w["ms_p50"],
+                "ms_p95": w["ms_p95"],
+                "frames": w["frames"],
+                "errors": w["errors"],
+                "mode": w["mode"],
+                "model_id": w["model_id"],
+                "worker_pid": w["pid"],
+                "worker_alive": w["alive"],
+                "worker_restarts": w["restarts"],
+                "last_error": w["last_error"],
+            },
+            "output": {
+                "size": None if latest is None else list(latest.size),
+                "mode": None if latest is None else latest.mode,
+                "degraded": latest is not None and latest.mode != "stitched",
+                "seq": None if latest is None else latest.seq,
+                "age_s": None if latest is None else round(time.time() - latest.published, 3),
+            },
+            "viewers": self.webrtc.connected,
+            "model": a["model"],
+            "alignment": {"notice": a["notice"], "job": a["job"]},
+            "latency": {
+                "probe": self.settings.latency_probe,
+                "pipeline_ms_p50": pct(0.5),
+                "pipeline_ms_p95": pct(0.95),
+            },
+        }

@@ -1,0 +1,300 @@
+"""The service's settings: pydantic-settings from ``TELESTITCH_*`` environment variables, an
+optional TOML or JSON config file, and command-line overrides (highest priority first: command
+line, environment, config file, defaults).
+
+A wrong setting fails at start with :class:`SettingsError`, whose message names the field and
+the environment variable that sets it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from contextvars import ContextVar
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import urlsplit
+
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+ENV_PREFIX = "TELESTITCH_"
+CAMERA_URI_HELP = "use v4l2:/dev/videoN, rtsp://HOST[:PORT]/PATH, file:PATH (a video file) or demo"
+
+
+class SettingsError(ValueError):
+    """A setting is wrong; the message names it."""
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A parsed camera URI: ``kind`` is one of v4l2, rtsp, file, demo; ``target`` the device,
+    URL, path or demo rig name ("" for the default rig)."""
+
+    kind: Literal["v4l2", "rtsp", "file", "demo"]
+    target: str
+
+    @property
+    def uri(self) -> str:
+        if self.kind == "rtsp":
+            return self.target
+        return f"{self.kind}:{self.target}" if self.target else self.kind
+
+
+def parse_camera_uri(uri: str) -> CameraSpec:
+    """``v4l2:/dev/video0`` | ``rtsp://...`` | ``rtsps://...`` | ``file:clip.mp4`` | ``demo``
+    (or ``demo:RIG``); ValueError naming what is wrong otherwise."""
+    text = uri.strip()
+    if not text:
+        raise ValueError(f"empty camera URI: {CAMERA_URI_HELP}")
+    lower = text.lower()
+    if lower in ("demo", "demo:"):
+        return CameraSpec("demo", "")
+    if lower.startswith("demo:"):
+        return CameraSpec("demo", text[5:])
+    if lower.startswith(("rtsp://", "rtsps://")):
+        parts = urlsplit(text)
+        if not parts.hostname:
+            raise ValueError(f"RTSP URI {uri!r} has no host: {CAMERA_URI_HELP}")
+        try:
+            parts.port  # noqa: B018 - raises ValueError on a bad port
+        except ValueError as exc:
+            raise ValueError(f"RTSP URI {uri!r} has a bad port: {exc}") from None
+        return CameraSpec("rtsp", text)
+    if lower.startswith("v4l2:"):
+        device = text[5:]
+        if device.startswith("//"):
+            device = device[2:]
+        if not device.startswith("/dev/"):
+            raise ValueError(f"V4L2 URI {uri!r} must name a device like v4l2:/dev/video0")
+        return CameraSpec("v4l2", device)
+    if lower.startswith("file:"):
+        path = text[5:]
+        if path.startswith("//"):
+            path = path[2:]
+        if not path:
+            raise ValueError(f"file URI {uri!r} names no file: use file:PATH")
+        return CameraSpec("file", path)
+    scheme = text.split(":", 1)[0] if ":" in text else text
+    raise ValueError(f"unknown camera URI {uri!r} (scheme {scheme!r}): {CAMERA_URI_HELP}")
+
+
+class IceServer(BaseModel):
+    """A STUN or TURN server for remote operators (a LAN needs none)."""
+
+    model_config = {"extra": "forbid"}
+
+    urls: list[str] | str = Field(description="stun:HOST:PORT or turn:HOST:PORT?transport=udp")
+    username: str | None = None
+    credential: str | None = None
+
+    @field_validator("urls")
+    @classmethod
+    def _check_urls(cls, value: list[str] | str) -> list[str] | str:
+        for url in [value] if isinstance(value, str) else value:
+            if not url.startswith(("stun:", "stuns:", "turn:", "turns:")):
+                raise ValueError(f"ICE server URL {url!r} must start with stun:, turn: or turns:")
+        return value
+
+
+_config_data: ContextVar[dict[str, Any] | None] = ContextVar("telestitch_config", default=None)
+
+
+class _ConfigFileSource(PydanticBaseSettingsSource):
+    """The settings read from the config file given to :func:`load_settings`."""
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        data = _config_data.get() or {}
+        return data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(_config_data.get() or {})
+
+
+class Settings(BaseSettings):
+    """Everything the live service can be told. Environment: ``TELESTITCH_<NAME>`` (lists and
+    objects as JSON); config file: the same names as keys (TOML or JSON)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        extra="forbid",
+        validate_default=True,
+        case_sensitive=False,
+    )
+
+    # Cameras
+    ff: str = Field(
+        "demo",
+        description="The forward-facing wide-angle camera: v4l2:/dev/videoN, rtsp://..., "
+        "file:PATH or demo (the embedded simulated robot)",
+    )
+    df: str = Field("demo", description="The downward-facing fisheye camera, as for ff")
+    width: int = Field(1280, ge=64, le=4096, description="Capture width asked of V4L2 cameras")
+    height: int = Field(720, ge=48, le=4096, description="Capture height asked of V4L2 cameras")
+    fps: int = Field(30, ge=1, le=120, description="Capture frame rate (V4L2, demo)")
+    v4l2_format: str = Field(
+        "mjpeg", description="V4L2 input pixel format (mjpeg, yuyv422, ...; empty = driver's)"
+    )
+    demo_size: tuple[int, int] = Field(
+        (640, 480), description="Width and height of the demo cameras' frames"
+    )
+    reconnect_min_s: float = Field(0.2, gt=0, description="First reconnection delay")
+    reconnect_max_s: float = Field(1.0, gt=0, description="Longest reconnection delay (backoff)")
+    read_timeout_s: float = Field(
+        3.0, gt=0, description="A camera that delivers no frame for this long is reopened"
+    )
+    stale_after_s: float = Field(
+        0.5,
+        gt=0,
+        description="A camera whose newest frame is older than this is treated as down "
+        "(the stream goes on with the other camera)",
+    )
+
+    # Stitching
+    process_width: int = Field(
+        640,
+        ge=0,
+        le=1920,
+        description="Width the frames are aligned and stitched at (height keeps the aspect); "
+        "0 keeps the camera size",
+    )
+    output_max_width: int = Field(
+        1280, ge=64, le=3840, description="Largest FDF video width (the canvas is scaled down)"
+    )
+    output_max_height: int = Field(
+        720,
+        ge=64,
+        le=3840,
+        description="Largest FDF video height (720: a tablet's screen height; every viewer's "
+        "encoder and browser pay for each pixel)",
+    )
+    latency_probe: bool = Field(
+        False,
+        description="Stamp each frame's capture time as a small code in its top-left corner "
+        "so that the page can show the capture-to-display latency",
+    )
+
+    # WebRTC
+    codecs: list[Literal["VP8", "H264"]] = Field(
+        ["VP8", "H264"], min_length=1, description="Video codecs offered, in preference order"
+    )
+    bitrate: int = Field(
+        2_500_000, ge=100_000, le=50_000_000, description="Start video bitrate per viewer (bit/s)"
+    )
+    max_bitrate: int = Field(
+        6_000_000, ge=100_000, le=50_000_000, description="Largest video bitrate (bit/s)"
+    )
+    ice_servers: list[IceServer] = Field(
+        [], description='STUN/TURN servers for remote operators, e.g. [{"urls": "stun:HOST:3478"}]'
+    )
+    ice_host_addresses: list[str] = Field(
+        [],
+        description="Only offer these local addresses as ICE host candidates (empty: all "
+        "interfaces but loopback; 127.0.0.1 for a browser on the same machine)",
+    )
+
+    # Service
+    host: str = Field("0.0.0.0", description="Address the HTTP server listens on")
+    port: int = Field(8080, ge=1, le=65535, description="HTTP port")
+    state_dir: Path = Field(
+        Path("~/.local/state/telestitch"),
+        description="Where the alignment model and other state are kept",
+    )
+    web_dir: Path | None = Field(
+        None, description="Static files to serve (default: the web/ pages)"
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info")
+
+    @field_validator("ff", "df")
+    @classmethod
+    def _check_camera(cls, value: str) -> str:
+        parse_camera_uri(value)
+        return value.strip()
+
+    @field_validator("state_dir")
+    @classmethod
+    def _expand(cls, value: Path) -> Path:
+        return value.expanduser()
+
+    @model_validator(mode="after")
+    def _check_bitrates(self) -> Settings:
+        if self.max_bitrate < self.bitrate:
+            raise ValueError(f"max_bitrate ({self.max_bitrate}) is below bitrate ({self.bitrate})")
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError("reconnect_max_s is below reconnect_min_s")
+        return self
+
+    @property
+    def cameras(self) -> dict[str, CameraSpec]:
+        return {"ff": parse_camera_uri(self.ff), "df": parse_camera_uri(self.df)}
+
+    @property
+    def demo(self) -> bool:
+        return any(spec.kind == "demo" for spec in self.cameras.values())
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, _ConfigFileSource(settings_cls))
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The settings in a TOML (``.toml``) or JSON file; SettingsError if unreadable. A TOML
+    file may keep them at top level or under a ``[telestitch]`` table."""
+    path = Path(path).expanduser()
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SettingsError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            data = tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise SettingsError(f"config file {path} is not valid: {exc}") from None
+    if isinstance(data, dict) and isinstance(data.get("telestitch"), dict) and len(data) == 1:
+        data = data["telestitch"]
+    if not isinstance(data, dict):
+        raise SettingsError(f"config file {path} must hold a table of settings")
+    return data
+
+
+def _describe(error: dict[str, Any], from_file: set[str]) -> str:
+    loc = [str(p) for p in error.get("loc", ())]
+    msg = str(error.get("msg", "invalid")).removeprefix("Value error, ")
+    if not loc:
+        return f"invalid settings: {msg}"
+    field = loc[0]
+    if error.get("type") == "extra_forbidden":
+        return f"unknown setting {field!r}"
+    name = ".".join(loc)
+    where = "config file" if field in from_file else f"env {ENV_PREFIX}{field.upper()}"
+    value = error.get("input")
+    shown = "" if isinstance(value, dict | list) or value is None else f" (got {value!r})"
+    return f"invalid setting {name} ({where}): {msg}{shown}"
+
+
+def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Settings:
+    """Settings from overrides, environment and ``config_file`` (or ``TELESTITCH_CONFIG``);
+    :class:`SettingsError` naming every wrong field."""
+    config_file = config_file or os.environ.get(f"{ENV_PREFIX}CONFIG") or None
+    data = read_config_file(config_file) if config_file else {}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    token = _config_data.set(data)
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        lines = [_describe(e, set(data) - set(overrides)) for e in exc.errors()]
+        raise SettingsError("; ".join(lines)) from None
+    finally:
+        _config_data.reset(token)

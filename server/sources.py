@@ -1,0 +1,440 @@
+"""Camera sources: one reader thread per camera keeps only its newest frame and capture time.
+
+V4L2 devices, RTSP streams and video files are read through PyAV (low-latency options for the
+live ones; files paced in real time and looping); ``demo`` renders the FF and DF views of a
+ground-truth virtual rig (``stitching.scenes``) from a robot pose. A camera that drops is
+reopened with exponential backoff; its state (live / reconnecting / failed: why) and fps are
+published in :meth:`CameraFeed.status`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .settings import CameraSpec, Settings
+
+log = logging.getLogger(__name__)
+
+#: Frames larger than this many pixels are shrunk (keeping their aspect) by the reader thread,
+#: so that the stitching worker's shared memory has a fixed size.
+MAX_INPUT_PIXELS = 1920 * 1080
+#: A camera that has been down this long (or never came up) is reported as failed.
+FAILED_AFTER_S = 10.0
+
+
+class CameraState(StrEnum):
+    STARTING = "starting"
+    LIVE = "live"
+    RECONNECTING = "reconnecting"
+    FAILED = "failed"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One decoded camera frame: BGR uint8 (H, W, 3); ``captured`` is ``time.time()`` when the
+    frame was captured (received, for network cameras); ``seq`` counts the camera's frames."""
+
+    image: np.ndarray
+    captured: float
+    seq: int
+
+
+class FrameBus:
+    """Wakes the stitching feeder whenever any camera has a new frame."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._version = 0
+
+    def notify(self) -> None:
+        with self._cond:
+            self._version += 1
+            self._cond.notify_all()
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    def wait(self, seen: int, timeout: float) -> int:
+        """Block until the version differs from ``seen`` (or timeout); the current version."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._version != seen, timeout)
+            return self._version
+
+
+class RateMeter:
+    """Events per second over a sliding window."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._times: deque[float] = deque()
+        self._lock = threading.Lock()
+
+    def tick(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self._times.append(now)
+            while self._times and now - self._times[0] > self.window_s:
+                self._times.popleft()
+
+    def rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            while self._times and now - self._times[0] > self.window_s:
+                self._times.popleft()
+            n = len(self._times)
+            if n < 2:
+                return 0.0
+            span = max(now - self._times[0], self._times[-1] - self._times[0], 1e-6)
+            return (n - 1) / span if now - self._times[-1] < 1.0 else n / self.window_s
+
+
+class CameraFeed:
+    """The newest frame of one camera and its state; written by its reader thread."""
+
+    def __init__(self, name: str, spec: CameraSpec, bus: FrameBus | None = None) -> None:
+        self.name = name
+        self.spec = spec
+        self.bus = bus
+        self._lock = threading.Lock()
+        self._frame: Frame | None = None
+        self._seq = 0
+        self.state = CameraState.STARTING
+        self.error: str | None = None
+        self.reconnects = 0
+        self.meter = RateMeter()
+        self.state_since = time.monotonic()
+
+    def push(self, image: np.ndarray, captured: float) -> None:
+        if image.shape[0] * image.shape[1] > MAX_INPUT_PIXELS:
+            scale = math.sqrt(MAX_INPUT_PIXELS / (image.shape[0] * image.shape[1]))
+            size = (int(image.shape[1] * scale) & ~1, int(image.shape[0] * scale) & ~1)
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        with self._lock:
+            self._seq += 1
+            self._frame = Frame(image, captured, self._seq)
+        self.meter.tick()
+        if self.state is not CameraState.LIVE:
+            self.set_state(CameraState.LIVE)
+        if self.bus is not None:
+            self.bus.notify()
+
+    def set_state(self, state: CameraState, error: str | None = None) -> None:
+        if state is not self.state:
+            log.info(
+                "camera %s (%s): %s%s", self.name, self.spec.uri, state, f": {error}" * bool(error)
+            )
+            self.state_since = time.monotonic()
+        if state is CameraState.RECONNECTING and self.state is CameraState.LIVE:
+            self.reconnects += 1
+        self.state = state
+        self.error = error if state is not CameraState.LIVE else None
+        if self.bus is not None:
+            self.bus.notify()
+
+    def latest(self) -> Frame | None:
+        with self._lock:
+            return self._frame
+
+    def fresh(self, max_age_s: float, now: float | None = None) -> Frame | None:
+        """The newest frame if the camera is live and the frame younger than ``max_age_s``."""
+        frame = self.latest()
+        now = time.time() if now is None else now
+        if frame is None or self.state is not CameraState.LIVE:
+            return None
+        return frame if now - frame.captured <= max_age_s else None
+
+    def status(self) -> dict[str, Any]:
+        frame = self.latest()
+        return {
+            "uri": self.spec.uri,
+            "kind": self.spec.kind,
+            "state": str(self.state),
+            "error": self.error,
+            "fps": round(self.meter.rate(), 2),
+            "frames": self._seq,
+            "reconnects": self.reconnects,
+            "size": None if frame is None else [frame.image.shape[1], frame.image.shape[0]],
+            "age_s": None if frame is None else round(time.time() - frame.captured, 3),
+        }
+
+
+class SourceStopped(Exception):
+    pass
+
+
+class Source(threading.Thread):
+    """A reader thread for one or more feeds: opens the camera, reads, and on any error reopens
+    it with exponential backoff (``reconnect_min_s`` doubling up to ``reconnect_max_s``)."""
+
+    def __init__(self, feeds: list[CameraFeed], settings: Settings) -> None:
+        super().__init__(name=f"camera-{'+'.join(f.name for f in feeds)}", daemon=True)
+        self.feeds = feeds
+        self.settings = settings
+        self._stop_event = threading.Event()
+        self.attempts = 0
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_event.is_set()
+
+    def frames(self) -> Iterator[None]:
+        """Open the camera and push frames to the feeds, yielding after each; raise on error."""
+        raise NotImplementedError
+
+    def run(self) -> None:
+        delay = self.settings.reconnect_min_s
+        down_since = time.monotonic()
+        ever_live = False
+        while not self.stopping:
+            self.attempts += 1
+            got = False
+            try:
+                for _ in self.frames():
+                    if not got:
+                        got = ever_live = True
+                        delay = self.settings.reconnect_min_s
+                    if self.stopping:
+                        break
+                if self.stopping:
+                    break
+                error = "the stream ended"
+            except SourceStopped:
+                break
+            except Exception as exc:  # any camera error: report it and reopen
+                error = describe_error(exc)
+                if self.stopping:
+                    break
+            now = time.monotonic()
+            if got:
+                down_since = now
+            failed = not ever_live or now - down_since > FAILED_AFTER_S
+            for feed in self.feeds:
+                feed.set_state(CameraState.FAILED if failed else CameraState.RECONNECTING, error)
+            self._stop_event.wait(delay)
+            delay = min(delay * 2, self.settings.reconnect_max_s)
+        for feed in self.feeds:
+            feed.set_state(CameraState.STOPPED)
+
+
+def describe_error(exc: BaseException) -> str:
+    """A short human reason for a camera error."""
+    text = str(exc).strip() or type(exc).__name__
+    name = type(exc).__name__
+    if name not in text and not isinstance(exc, OSError | RuntimeError):
+        text = f"{name}: {text}"
+    return text
+
+
+class PyAVSource(Source):
+    """V4L2, RTSP or a video file through PyAV (FFmpeg)."""
+
+    def __init__(self, feed: CameraFeed, settings: Settings) -> None:
+        super().__init__([feed], settings)
+        self.spec = feed.spec
+
+    def open(self) -> Any:
+        import av
+
+        s = self.settings
+        kind, target = self.spec.kind, self.spec.target
+        timeout = (max(s.read_timeout_s, 2.0), s.read_timeout_s)
+        if kind == "v4l2":
+            if not Path(target).exists():
+                raise FileNotFoundError(f"cannot open {target}: no such device")
+            options = {"video_size": f"{s.width}x{s.height}", "framerate": str(s.fps)}
+            if s.v4l2_format:
+                options["input_format"] = s.v4l2_format
+            return av.open(target, format="v4l2", options=options, timeout=timeout)
+        if kind == "rtsp":
+            options = {
+                "rtsp_transport": "tcp",
+                "fflags": "nobuffer",
+                "flags": "low_delay",
+                "max_delay": "200000",
+                "analyzeduration": "100000",
+                "probesize": "32768",
+            }
+            return av.open(target, options=options, timeout=timeout)
+        if kind == "file":
+            if not Path(target).is_file():
+                raise FileNotFoundError(f"cannot open {target}: no such file")
+            return av.open(target)
+        raise ValueError(f"PyAVSource cannot read {self.spec.uri}")
+
+    def frames(self) -> Iterator[None]:
+        feed = self.feeds[0]
+        container = self.open()
+        try:
+            stream = container.streams.video[0]
+            live = self.spec.kind != "file"
+            ctx = stream.codec_context
+            ctx.thread_type = "SLICE" if live else "AUTO"
+            if live:
+                ctx.flags |= 1 << 19  # AV_CODEC_FLAG_LOW_DELAY
+                for frame in container.decode(stream):
+                    image = frame.to_ndarray(format="bgr24")
+                    feed.push(image, time.time())
+                    yield
+                    if self.stopping:
+                        return
+                return
+            yield from self._play_file(container, stream, feed)
+        finally:
+            container.close()
+
+    def _play_file(self, container: Any, stream: Any, feed: CameraFeed) -> Iterator[None]:
+        """A file in real time, looping without a gap: at its end it seeks back to the start
+        and its clock runs on by the clip's length."""
+        period = 1.0 / float(stream.average_rate or stream.guessed_rate or self.settings.fps)
+        start = time.monotonic()
+        offset = 0.0  # seconds of clip played before this loop
+        while not self.stopping:
+            first: float | None = None
+            last = 0.0
+            count = 0
+            for frame in container.decode(stream):
+                t = frame.time if frame.time is not None else count * period
+                if first is None:
+                    first = t
+                last = t - first
+                count += 1
+                image = frame.to_ndarray(format="bgr24")
+                now = time.monotonic()
+                due = start + offset + last
+                if due > now:
+                    if self._stop_event.wait(min(due - now, 1.0)):
+                        return
+                elif now - due > 0.5:  # too slow to keep up: restart the clock
+                    start, offset = now - last, 0.0
+                feed.push(image, time.time())
+                yield
+                if self.stopping:
+                    return
+            if not count:
+                raise RuntimeError(f"{self.spec.target}: no video frames")
+            offset += last + period
+            container.seek(0)
+
+
+class ScriptedPath:
+    """The demo robot's slow scripted motion until a robot driver moves it: it stands still,
+    turns to look left, stands, looks right, stands, and turns back, rolling a little forward
+    and back as it turns. ``pose()`` -> (x m, y m, heading rad).
+
+    The stops are real: while the pose does not change the demo cameras are not re-rendered
+    (a still camera's frames are the same picture), which keeps the demo light on the CPU.
+    """
+
+    #: (duration s, heading rad at the end, x m at the end) of each leg, from (0, 0) at rest.
+    LEGS = (
+        (4.0, 0.0, 0.0),
+        (3.0, 0.35, 0.1),
+        (4.0, 0.35, 0.1),
+        (5.0, -0.35, -0.1),
+        (4.0, -0.35, -0.1),
+        (3.0, 0.0, 0.0),
+    )
+
+    def __init__(self, speed: float = 1.0) -> None:
+        self.speed = speed
+        self._t0 = time.monotonic()
+        self.period_s = sum(leg[0] for leg in self.LEGS)
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        t = (t * self.speed) % self.period_s
+        heading = x = 0.0
+        for duration, h1, x1 in self.LEGS:
+            if t <= duration:
+                s = 0.5 - 0.5 * math.cos(math.pi * t / duration)  # eased
+                return x + (x1 - x) * s, 0.0, heading + (h1 - heading) * s
+            t -= duration
+            heading, x = h1, x1
+        return x, 0.0, heading
+
+    def pose(self) -> tuple[float, float, float]:
+        return self.at(time.monotonic() - self._t0)
+
+
+PoseProvider = Callable[[], tuple[float, float, float]]
+
+
+class DemoSource(Source):
+    """Renders the demo rig's FF and DF views at ``fps`` from the pose of ``pose`` (in a render
+    process of its own, see :mod:`server.demo`)."""
+
+    def __init__(
+        self,
+        feeds: dict[str, CameraFeed],
+        settings: Settings,
+        rig: str = "",
+        pose: PoseProvider | None = None,
+    ) -> None:
+        super().__init__(list(feeds.values()), settings)
+        self.named = feeds
+        self.rig = rig
+        self.pose = pose or ScriptedPath().pose
+        self.last_render_ms = 0.0
+
+    def frames(self) -> Iterator[None]:
+        from .demo import DemoRenderer
+
+        renderer = DemoRenderer(self.rig, tuple(self.settings.demo_size))
+        try:
+            period = 1.0 / self.settings.fps
+            due = time.monotonic()
+            last: tuple | None = None
+            views: dict[str, np.ndarray] = {}
+            while not self.stopping:
+                captured = time.time()
+                pose = tuple(round(float(v), 6) for v in self.pose())
+                if pose != last:  # a still robot's cameras see the same picture
+                    ff, df = renderer.render(pose)
+                    self.last_render_ms = renderer.last_ms
+                    views, last = {"ff": ff, "df": df}, pose
+                for name, feed in self.named.items():
+                    feed.push(views[name], captured)
+                yield
+                due += period
+                wait = due - time.monotonic()
+                if wait > 0:
+                    if self._stop_event.wait(wait):
+                        return
+                elif wait < -period:
+                    due = time.monotonic()  # slower than fps: do not try to catch up
+        finally:
+            renderer.close()
+
+
+def make_sources(
+    settings: Settings, bus: FrameBus, pose: PoseProvider | None = None
+) -> tuple[dict[str, CameraFeed], list[Source]]:
+    """The two feeds ("ff", "df") and the reader threads (not started) that fill them."""
+    specs = settings.cameras
+    feeds = {name: CameraFeed(name, spec, bus) for name, spec in specs.items()}
+    sources: list[Source] = []
+    demo: dict[str, dict[str, CameraFeed]] = {}
+    for name, spec in specs.items():
+        if spec.kind == "demo":
+            demo.setdefault(spec.target, {})[name] = feeds[name]
+        else:
+            sources.append(PyAVSource(feeds[name], settings))
+    for rig, named in demo.items():
+        sources.append(DemoSource(named, settings, rig=rig, pose=pose))
+    return feeds, sources

@@ -1,0 +1,263 @@
+"""WebRTC: one FDF source track, one relayed track per viewer, offer/answer signalling.
+
+- The server answers as DTLS *server*: aiortc 1.16 with cryptography 51 never completes the
+  handshake as DTLS client with Chromium (DESIGN.md, known pitfalls), so the offer's
+  ``a=setup:actpass`` is read as ``active`` (the browser is the DTLS client).
+- ``MediaRelay.subscribe(track, buffered=False)``: each viewer only ever gets the newest frame;
+  stale frames are dropped, never queued.
+- The source track's ``recv()`` does no CPU work: the frame was stitched, converted to I420
+  and wrapped in an ``av.VideoFrame`` by the stitching worker and its feeder thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import fractions
+import logging
+import re
+import time
+import uuid
+from typing import Any
+
+from aiortc import (
+    MediaStreamTrack,
+    RTCConfiguration,
+    RTCIceServer,
+    RTCPeerConnection,
+    RTCRtpSender,
+    RTCSessionDescription,
+)
+from aiortc.contrib.media import MediaRelay
+
+from .settings import Settings
+from .worker import OutputFrame
+
+log = logging.getLogger(__name__)
+
+VIDEO_CLOCK = 90_000
+TIME_BASE = fractions.Fraction(1, VIDEO_CLOCK)
+MAX_SDP_BYTES = 64 * 1024
+#: A connected viewer whose browser sent no RTCP report for this long has gone (closed tab,
+#: lost network): it is dropped, so that its encoder stops (ICE alone takes ~30 s to notice).
+SILENT_VIEWER_S = 6.0
+#: A viewer that does not connect within this time is dropped.
+CONNECT_TIMEOUT_S = 60.0
+
+
+class OfferError(ValueError):
+    """A malformed or unusable offer (answered with HTTP 400 and this reason)."""
+
+
+class FrameHub:
+    """The newest FDF frame, on the event loop: published from the feeder thread through
+    ``loop.call_soon_threadsafe(hub.publish, frame)``."""
+
+    def __init__(self) -> None:
+        self.latest: OutputFrame | None = None
+        self._event = asyncio.Event()
+
+    def publish(self, frame: OutputFrame) -> None:
+        self.latest = frame
+        event, self._event = self._event, asyncio.Event()
+        event.set()
+
+    async def next(self, after_seq: int) -> OutputFrame:
+        """The newest frame with ``seq > after_seq`` (waits for one)."""
+        while self.latest is None or self.latest.seq <= after_seq:
+            await self._event.wait()
+        return self.latest
+
+
+class FDFTrack(MediaStreamTrack):
+    """The FDF video: each ``recv()`` returns the newest stitched frame not yet sent."""
+
+    kind = "video"
+
+    def __init__(self, hub: FrameHub, on_frame: Any = None) -> None:
+        super().__init__()
+        self.hub = hub
+        self.on_frame = on_frame
+        self._last_seq = 0
+        self._t0 = time.monotonic()
+
+    async def recv(self):  # type: ignore[override]
+        frame = await self.hub.next(self._last_seq)
+        self._last_seq = frame.seq
+        video = frame.video_frame
+        video.pts = int((time.monotonic() - self._t0) * VIDEO_CLOCK)
+        video.time_base = TIME_BASE
+        if self.on_frame is not None:
+            self.on_frame(frame)
+        return video
+
+
+def force_dtls_server(sdp: str) -> str:
+    """The offer with ``a=setup:actpass`` read as ``a=setup:active``, so that our answer takes
+    the DTLS server role (``passive``)."""
+    return re.sub(r"(?m)^a=setup:actpass\r?$", "a=setup:active\r", sdp)
+
+
+def check_offer(sdp: Any, kind: Any) -> str:
+    """The offer's SDP if it is one we can answer; :class:`OfferError` naming why not."""
+    if kind != "offer":
+        raise OfferError(f"type must be 'offer', got {kind!r}")
+    if not isinstance(sdp, str) or not sdp.strip():
+        raise OfferError("sdp must be a non-empty string")
+    if len(sdp) > MAX_SDP_BYTES:
+        raise OfferError(f"sdp is over {MAX_SDP_BYTES} bytes")
+    if not sdp.lstrip().startswith("v=0"):
+        raise OfferError("sdp does not start with 'v=0': not a session description")
+    if not re.search(r"(?m)^m=video ", sdp):
+        raise OfferError("the offer has no video section: add a recvonly video transceiver")
+    if not re.search(r"(?m)^a=fingerprint:", sdp):
+        raise OfferError("the offer has no DTLS fingerprint")
+    return sdp.replace("\r\n", "\n").replace("\n", "\r\n")
+
+
+def _patch_host_addresses(addresses: list[str]) -> None:
+    """Make aioice offer only ``addresses`` as host candidates (e.g. 127.0.0.1)."""
+    import aioice.ice
+
+    if not addresses:
+        return
+    chosen = list(addresses)
+
+    def get_host_addresses(use_ipv4: bool, use_ipv6: bool) -> list[str]:
+        return [a for a in chosen if (":" in a and use_ipv6) or (":" not in a and use_ipv4)]
+
+    aioice.ice.get_host_addresses = get_host_addresses
+
+
+def _set_bitrates(start: int, maximum: int) -> None:
+    """aiortc keeps its encoders' bitrates as module constants: set them from the settings."""
+    from aiortc.codecs import h264, vpx
+
+    for module in (vpx, h264):
+        module.DEFAULT_BITRATE = start
+        module.MAX_BITRATE = maximum
+        module.MIN_BITRATE = min(module.MIN_BITRATE, start)
+
+
+async def _last_report(pc: RTCPeerConnection) -> float:
+    """When the browser last sent an RTCP receiver report (0 if never)."""
+    last = 0.0
+    for stats in (await pc.getStats()).values():
+        if stats.type == "remote-inbound-rtp":
+            last = max(last, stats.timestamp.timestamp())
+    return last
+
+
+class Viewer:
+    def __init__(self, pc: RTCPeerConnection, track: MediaStreamTrack) -> None:
+        self.id = uuid.uuid4().hex[:8]
+        self.pc = pc
+        self.track = track
+        self.created = time.time()
+        self.connected_at: float | None = None
+
+
+class WebRTCServer:
+    """Answers offers; keeps one peer connection per viewer."""
+
+    def __init__(self, settings: Settings, hub: FrameHub, on_frame: Any = None) -> None:
+        self.settings = settings
+        self.hub = hub
+        self.relay = MediaRelay()
+        self.source = FDFTrack(hub, on_frame)
+        self.viewers: dict[str, Viewer] = {}
+        self._watchdog: asyncio.Task | None = None
+        _patch_host_addresses(settings.ice_host_addresses)
+        _set_bitrates(settings.bitrate, settings.max_bitrate)
+
+    def start(self) -> None:
+        self._watchdog = asyncio.get_running_loop().create_task(self._watch())
+
+    async def _watch(self) -> None:
+        while True:
+            await asyncio.sleep(2.0)
+            now = time.time()
+            for viewer in list(self.viewers.values()):
+                try:
+                    if viewer.connected_at is None:
+                        if now - viewer.created > CONNECT_TIMEOUT_S:
+                            log.info("viewer %s never connected: dropped", viewer.id)
+                            await self._drop(viewer)
+                        continue
+                    last = max(viewer.connected_at, await _last_report(viewer.pc))
+                    if now - last > SILENT_VIEWER_S:
+                        log.info("viewer %s silent for %.0f s: dropped", viewer.id, now - last)
+                        await self._drop(viewer)
+                except Exception:  # never let one viewer stop the watchdog
+                    log.exception("viewer watchdog")
+
+    def _configuration(self) -> RTCConfiguration:
+        servers = [
+            RTCIceServer(urls=s.urls, username=s.username, credential=s.credential)
+            for s in self.settings.ice_servers
+        ]
+        return RTCConfiguration(iceServers=servers or None)
+
+    def _codecs(self) -> list:
+        available = RTCRtpSender.getCapabilities("video").codecs
+        chosen = []
+        for name in self.settings.codecs:
+            chosen += [c for c in available if c.mimeType.lower() == f"video/{name.lower()}"]
+        return chosen + [c for c in available if c.mimeType.lower() == "video/rtx"]
+
+    @property
+    def connected(self) -> int:
+        return sum(1 for v in self.viewers.values() if v.pc.connectionState == "connected")
+
+    async def answer(self, sdp: Any, kind: Any) -> dict[str, str]:
+        sdp = force_dtls_server(check_offer(sdp, kind))
+        pc = RTCPeerConnection(self._configuration())
+        track = self.relay.subscribe(self.source, buffered=False)
+        viewer = Viewer(pc, track)
+        self.viewers[viewer.id] = viewer
+
+        @pc.on("connectionstatechange")
+        async def _changed() -> None:
+            log.info("viewer %s: %s", viewer.id, pc.connectionState)
+            if pc.connectionState == "connected" and viewer.connected_at is None:
+                viewer.connected_at = time.time()
+            if pc.connectionState in ("failed", "closed"):
+                await self._drop(viewer)
+
+        try:
+            # The transceiver exists before the offer is applied: aiortc settles the codecs
+            # while applying it, from the transceiver's preferences.
+            transceiver = pc.addTransceiver(track, direction="sendonly")
+            transceiver.setCodecPreferences(self._codecs())
+            await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type="offer"))
+            if transceiver.mid is None:
+                raise OfferError("the offer has no video section")
+            answer = await pc.createAnswer()
+            await pc.setLocalDescription(answer)
+        except OfferError:
+            await self._drop(viewer)
+            raise
+        except Exception as exc:  # aiortc's parser and negotiation errors
+            await self._drop(viewer)
+            raise OfferError(f"cannot answer this offer: {type(exc).__name__}: {exc}") from None
+        desc = pc.localDescription
+        return {"sdp": desc.sdp, "type": desc.type, "viewer": viewer.id}
+
+    async def _drop(self, viewer: Viewer) -> None:
+        if self.viewers.pop(viewer.id, None) is None:
+            return
+        with contextlib.suppress(Exception):
+            viewer.track.stop()
+        with contextlib.suppress(Exception):
+            await viewer.pc.close()
+
+    async def close(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+        await asyncio.gather(*(self._drop(v) for v in list(self.viewers.values())))
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "viewers": self.connected,
+            "peers": {v.id: v.pc.connectionState for v in self.viewers.values()},
+        }

@@ -1,0 +1,82 @@
+"""Fixtures of the live-service tests: still-image video files of real image pairs, a saved
+model of the carpark pair, JPEG frames for the RTSP servers."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from ..shared_data import real_image
+
+
+def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) -> Path:
+    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ)."""
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=fps)
+        stream.width, stream.height = image.shape[1], image.shape[0]
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"preset": "ultrafast", "crf": "18"}
+        stream.time_base = Fraction(1, fps)
+        for i in range(frames):
+            noisy = np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255)
+            frame = av.VideoFrame.from_ndarray(noisy.astype(np.uint8), format="bgr24")
+            frame.pts = i
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    return path
+
+
+@pytest.fixture(scope="session")
+def media_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("media")
+
+
+@pytest.fixture(scope="session")
+def carpark_videos(carpark, media_dir) -> dict[str, Path]:
+    """The carpark pair (640x480) as two one-second looping clips."""
+    ff, df = carpark
+    return {
+        "ff": write_video(media_dir / "carpark_ff.mp4", ff),
+        "df": write_video(media_dir / "carpark_df.mp4", df),
+    }
+
+
+@pytest.fixture(scope="session")
+def unrelated_video(media_dir) -> Path:
+    """A texture that shares nothing with the carpark: alignment with it must fail."""
+    image = real_image("textures/" + _first_texture(), width=640)
+    image = cv2.resize(image, (640, 480), interpolation=cv2.INTER_AREA)
+    return write_video(media_dir / "unrelated.mp4", image)
+
+
+def _first_texture() -> str:
+    from ..shared_data import SHARED
+
+    names = sorted(p.name for p in (SHARED / "textures").glob("*.jpg"))
+    if not names:
+        pytest.skip("no textures in ../shared/data/textures")
+    return names[0]
+
+
+@pytest.fixture(scope="session")
+def carpark_model_file(carpark_model, media_dir) -> Path:
+    path = media_dir / "carpark_model.npz"
+    carpark_model.save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def carpark_jpegs(carpark, media_dir) -> dict[str, Path]:
+    paths = {}
+    for name, image in zip(("ff", "df"), carpark, strict=True):
+        paths[name] = media_dir / f"carpark_{name}.jpg"
+        cv2.imwrite(str(paths[name]), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return paths

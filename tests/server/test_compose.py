@@ -1,0 +1,73 @@
+"""Composition in the worker (output size, one camera alone, preview, banner) and pairing."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from server.compose import Compositor, banner, fit_size, preview, to_size
+from server.pairing import Pairer
+from server.settings import CameraSpec
+from server.sources import CameraFeed, CameraState
+
+
+def test_fit_size_shrinks_only_and_keeps_even_sides():
+    assert fit_size((762, 902), (1280, 1280)) == (762, 902)
+    assert fit_size((967, 511), (1280, 1280)) == (966, 510)  # crops the odd pixel
+    assert fit_size((2000, 1000), (1000, 1000)) == (1000, 500)
+    w, h = fit_size((969, 513), (640, 640))
+    assert w <= 640 and h <= 640 and w % 2 == 0 and h % 2 == 0
+
+
+def test_one_camera_alone_in_its_place(carpark_model, carpark):
+    ff, df = carpark
+    comp = Compositor(carpark_model)
+    w, h = carpark_model.canvas_size
+    for name, image in (("ff", ff), ("df", df)):
+        alone = comp.alone(name, image)
+        assert alone.shape == (h, w, 3)
+        t = carpark_model.tables(name)
+        x0, y0, x1, y1 = t.roi
+        inside = np.zeros((h, w), bool)
+        inside[y0:y1, x0:x1] = t.mask
+        assert not alone[~inside].any()  # nothing outside that camera's place
+        assert alone[inside].mean() > 20  # and its picture inside
+        np.testing.assert_array_equal(alone, carpark_model.warp(name, image) * inside[..., None])
+
+
+def test_preview_and_banner():
+    ff = np.full((480, 640, 3), 200, np.uint8)
+    frame = preview(ff, None, 320)
+    assert frame.shape == (480, 320, 3)
+    assert frame[:240].mean() == 200 and frame[240:].mean() == 0
+    banner(frame, "DF camera reconnecting: connection refused - showing FF only")
+    top = frame[:20].reshape(-1, 3).mean(axis=0)
+    assert top[2] > top[0] + 40  # a red band (BGR) across the top
+    assert to_size(ff, (640, 480)) is ff
+
+
+def _feed(name: str) -> CameraFeed:
+    return CameraFeed(name, CameraSpec("file", f"{name}.mp4"))
+
+
+def test_pairing_takes_the_newest_and_names_what_is_missing():
+    feeds = {"ff": _feed("ff"), "df": _feed("df")}
+    pairer = Pairer(feeds, stale_after_s=0.5)
+    pair = pairer.newest()
+    assert pair.missing == ["ff", "df"] and pair.notice.startswith("No camera")
+    image = np.zeros((4, 4, 3), np.uint8)
+    now = time.time()
+    feeds["ff"].push(image, now - 0.1)
+    feeds["ff"].push(image, now - 0.05)
+    feeds["df"].push(image, now - 0.2)
+    pair = pairer.newest(now)
+    assert pair.complete and pair.notice is None
+    assert pair.key == (2, 1) and pair.captured == now - 0.2
+    feeds["df"].set_state(CameraState.RECONNECTING, "connection refused")
+    pair = pairer.newest(now)
+    assert pair.present == ["ff"]
+    assert pair.notice == "DF camera reconnecting: connection refused - showing FF only"
+    feeds["df"].push(image, now - 2.0)  # live again, but its newest frame is stale
+    pair = pairer.newest(now)
+    assert pair.missing == ["df"] and "no frame for 2.0 s" in pair.notice

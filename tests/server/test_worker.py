@@ -1,0 +1,188 @@
+"""The stitching worker process through its client: shared memory in and out, the model loaded
+once, stitched frames equal to the library's, one camera down -> that camera alone with a
+banner, a new model swapped in (or refused, keeping the old), restarted when it dies."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+import stitching
+from server.compose import fit_size
+from server.pairing import Pairer
+from server.settings import CameraSpec
+from server.sources import CameraFeed, CameraState, FrameBus
+from server.worker import OutputFrame, WorkerClient
+
+from .harness import wait_for
+
+
+class Rig:
+    """Two feeds that a thread fills with the same pair at ~30 fps (like live cameras)."""
+
+    def __init__(self, ff: np.ndarray, df: np.ndarray) -> None:
+        self.bus = FrameBus()
+        self.feeds = {n: CameraFeed(n, CameraSpec("file", n), self.bus) for n in ("ff", "df")}
+        self.images = {"ff": ff, "df": df}
+        self.paused: set[str] = set()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(1 / 30):
+            now = time.time()
+            for name, feed in self.feeds.items():
+                if name not in self.paused:
+                    feed.push(self.images[name], now)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join()
+
+
+@pytest.fixture(scope="module")
+def rig(carpark):
+    r = Rig(*carpark)
+    yield r
+    r.stop()
+
+
+@pytest.fixture(scope="module")
+def client(rig):
+    frames: list[OutputFrame] = []
+    c = WorkerClient(
+        Pairer(rig.feeds, stale_after_s=0.3),
+        rig.bus,
+        frames.append,
+        output_max=(1280, 1280),
+        process_width=640,
+    )
+    c.frames = frames  # type: ignore[attr-defined]
+    c.start()
+    yield c
+    c.stop()
+
+
+def _next(client, after: int, timeout: float = 30, mode: str | None = None) -> OutputFrame:
+    def newer():
+        for f in reversed(client.frames[-5:]):
+            if f.seq > after and (mode is None or f.mode == mode):
+                return f
+        return None
+
+    return wait_for(newer, timeout, f"a frame after {after}" + (f" in mode {mode}" if mode else ""))
+
+
+def test_preview_before_a_model(client):
+    frame = _next(client, 0, timeout=60)
+    assert frame.mode == "preview" and frame.model_id is None
+    assert frame.size == (640, 960)  # the two cameras one above the other
+
+
+def test_stitches_like_the_library(client, carpark_model_file, carpark):
+    report = client.load_model("m1", str(carpark_model_file)).result(timeout=60)
+    assert report["ok"], report
+    frame = _next(client, client.frames[-1].seq, mode="stitched")
+    model = stitching.AlignmentModel.load(carpark_model_file)
+    w, h = model.canvas_size
+    assert frame.model_id == "m1" and frame.size == fit_size((w, h), (1280, 1280))
+    expected = stitching.Stitcher(model).stitch(*carpark)[: frame.size[1], : frame.size[0]]
+    got = frame.bgr()
+    # Through I420 (4:2:0 chroma) the frame is the library's stitched frame.
+    diff = np.abs(got.astype(int) - expected.astype(int)).mean()
+    assert diff < 4, diff
+    assert frame.video_frame.format.name == "yuv420p"
+    assert (frame.video_frame.width, frame.video_frame.height) == frame.size
+
+
+def test_one_camera_down_goes_on_alone_with_a_banner(client, rig, carpark_model_file):
+    seq = _next(client, 0, mode="stitched").seq
+    rig.paused.add("df")
+    rig.feeds["df"].set_state(CameraState.RECONNECTING, "connection refused")
+    try:
+        frame = _next(client, seq, mode="ff-only")
+        model = stitching.AlignmentModel.load(carpark_model_file)
+        image = frame.bgr()
+        band = image[:20].reshape(-1, 3).mean(axis=0)
+        assert band[2] > band[0] + 40  # the red banner
+        # Below the banner, only FF's place on the canvas shows a picture.
+        t = model.tables("df")
+        ff_t = model.tables("ff")
+        w, h = model.canvas_size
+        df_only = np.zeros((h, w), bool)
+        df_only[t.roi[1] : t.roi[3], t.roi[0] : t.roi[2]] = t.mask
+        ffm = np.zeros((h, w), bool)
+        ffm[ff_t.roi[1] : ff_t.roi[3], ff_t.roi[0] : ff_t.roi[2]] = ff_t.mask
+        fw, fh = frame.size
+        df_only, ffm = df_only[:fh, :fw], ffm[:fh, :fw]
+        region = df_only & ~ffm
+        region[:60] = False
+        assert image[region].mean() < 8  # DF's own area is black
+        assert image[ffm & (np.arange(fh)[:, None] > 60)].mean() > 30
+    finally:
+        rig.paused.discard("df")
+    frame = _next(client, frame.seq, mode="stitched")  # recovers by itself
+
+
+def test_frames_of_another_size_are_resized_to_the_model(client, rig, carpark):
+    seq = _next(client, 0, mode="stitched").seq
+    big = {n: cv2.resize(im, (1280, 960)) for n, im in zip(("ff", "df"), carpark, strict=True)}
+    old = dict(rig.images)
+    rig.images.update(big)
+    try:
+        frame = _next(client, seq + 3, mode="stitched")
+        assert client.stats.errors == 0
+    finally:
+        rig.images.update(old)
+    assert frame.model_id == "m1"
+
+
+def test_a_bad_model_is_refused_and_the_old_one_kept(client, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    report = client.load_model("bad", str(bad)).result(timeout=60)
+    assert not report["ok"] and "not a telestitch alignment model" in report["error"]
+    frame = _next(client, client.frames[-1].seq, mode="stitched")
+    assert frame.model_id == "m1"
+
+
+def test_a_new_model_is_swapped_in(client, carpark_model_file, tmp_path):
+    second = tmp_path / "m2.npz"
+    second.write_bytes(carpark_model_file.read_bytes())
+    report = client.load_model("m2", str(second)).result(timeout=60)
+    assert report["ok"]
+    frame = _next(client, client.frames[-1].seq, mode="stitched")
+    assert frame.model_id == "m2"
+    seqs = [f.seq for f in client.frames]
+    assert seqs == sorted(seqs)
+
+
+def test_a_dead_worker_is_restarted_with_its_model(client):
+    pid = client.pid
+    restarts = client.stats.restarts
+    client.crash_for_test()
+    wait_for(lambda: client.pid != pid and client.status()["alive"], 60, "a new worker")
+    assert client.stats.restarts == restarts + 1
+    frame = _next(client, client.frames[-1].seq, mode="stitched")
+    assert frame.model_id == "m2"
+
+
+def test_frames_of_another_aspect_are_flagged(client, rig, carpark):
+    seq = _next(client, 0, mode="stitched").seq
+    wide = {n: cv2.resize(im, (1280, 720)) for n, im in zip(("ff", "df"), carpark, strict=True)}
+    old = dict(rig.images)
+    rig.images.update(wide)
+    try:
+        frame = _next(client, seq + 3, mode="stitched")
+        band = frame.bgr()[:20].reshape(-1, 3).mean(axis=0)
+        assert band[2] > band[0] + 40  # a banner: realign, the model is for another size
+    finally:
+        rig.images.update(old)
+    frame = _next(client, frame.seq + 3, mode="stitched")
+    band = frame.bgr()[:20].reshape(-1, 3).mean(axis=0)
+    assert not band[2] > band[0] + 40
