@@ -18,6 +18,7 @@ from .integration import IntegratedWarp, fit_similarity
 from .lens_prior import LensPairPrior, fit_lens_prior
 from .mesh import MeshWarp
 from .model import AlignmentModel
+from .occlusion import occluded_in_df
 
 MIN_MATCHES = 12
 MIN_INLIERS = 12
@@ -124,7 +125,8 @@ class Aligner:
             ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
 
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
-        model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid)
+        occluded = occluded_in_df(ff, df, df_mesh, df_valid)
+        model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid & ~occluded)
         residual = check_residual(model, inl.ff, inl.df)
         dense_gap = np.linalg.norm(
             model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1
@@ -139,6 +141,7 @@ class Aligner:
             correspondences=len(ff_pts),
             residual_px=float(np.sqrt(np.mean(residual**2))),
             residual_p90_px=float(np.percentile(residual, 90)),
+            occluded_df_share=float(occluded.mean()),
             dense_residual_px=float(np.sqrt(np.nanmean(dense_gap**2))),
             lens_prior_rms_px=prior.rms if prior is not None else None,
             seconds=time.perf_counter() - started,
