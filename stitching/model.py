@@ -123,6 +123,15 @@ class AlignmentModel:
         map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         return WarpTables((int(x0), int(y0), int(x1), int(y1)), map1, map2, mask)
 
+    def coverage_mask(self, name: str) -> np.ndarray:
+        """(height, width) bool: canvas pixels that show a valid pixel of image ``name``."""
+        t = self.tables(name)
+        w, h = self.canvas_size
+        mask = np.zeros((h, w), bool)
+        x0, y0, x1, y1 = t.roi
+        mask[y0:y1, x0:x1] = t.mask
+        return mask
+
     def warp(self, name: str, image: np.ndarray) -> np.ndarray:
         """Image ``name`` on a full black canvas (for previews and benchmarks)."""
         t = self.tables(name)

@@ -111,3 +111,29 @@ def test_absurd_canvas_is_refused():
     huge = MeshWarp.from_function((640, 480), 8, lambda p: p * 6.0)
     with pytest.raises(stitching.AlignmentError, match="canvas would be"):
         canvas_model(ff, huge, valid, valid)
+
+
+@pytest.mark.parametrize("name", ["football", "railtracks", "carpark"])
+def test_real_pairs_align_better_than_one_global_homography(name):
+    from stitching.bench.align import REAL_PAIRS, real_pairs
+
+    from .shared_data import SHARED
+
+    files = {n: (a, b) for n, a, b in REAL_PAIRS}
+    real_image(f"pairs/{files[name][0]}")  # skips when ../shared is absent
+    results = dict(
+        (n, (ours, ref)) for n, ours, ref in real_pairs(SHARED / "pairs", only=name) if n == name
+    )
+    ours, reference = results[name]
+    assert float(ours) > float(reference)
+
+
+def test_fisheye_rim_pair_fails_clearly_or_aligns():
+    front = real_image("pairs/fusion_front.jpg")
+    back = real_image("pairs/fusion_back.jpg")
+    try:
+        model = stitching.align(front, back)
+    except stitching.AlignmentError as exc:
+        assert "matches" in str(exc) or "overlap" in str(exc)
+    else:
+        assert model.stats["residual_px"] < 4.0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -100,7 +101,7 @@ def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
     else:
         from ..dlt import apply_homography
 
-        df_mesh = MeshWarp.from_function(df_size, 8, lambda p: apply_homography(Hg, p))
+        df_mesh = MeshWarp.from_function(df_size, 8, lambda p, H=Hg: apply_homography(H, p))
         rows.append(
             measure(
                 rig_name, "global H (MAGSAC)", quality.MeshPair(identity, df_mesh), pair, seconds
@@ -172,6 +173,11 @@ def main(args) -> int:
     cv2.setNumThreads(1)
     rows = run(args.rig or None, args.noise, paper=not args.no_paper)
     print(format_rows(rows))
+    if args.pairs and args.pairs.is_dir():
+        print("\nreal pairs (640 px wide): NCC of the warped images over the overlap")
+        print(f"{'pair':<12}{'telestitch':>12}  global H (MAGSAC)")
+        for name, ours, reference in real_pairs(args.pairs):
+            print(f"{name:<12}{ours:>12}  {reference}")
     ours = [r for r in rows if r.method == "telestitch"]
     return 0 if all(r.passes() for r in ours) else 1
 
@@ -183,4 +189,67 @@ def add_command(bench_subparsers) -> None:
     p.add_argument("--rig", action="append", help="only this rig (repeatable)")
     p.add_argument("--noise", type=float, default=1.0, help="sensor noise sigma, grey levels")
     p.add_argument("--no-paper", action="store_true", help="skip the paper-integration row")
+    p.add_argument(
+        "--pairs",
+        type=Path,
+        default=Path(__file__).resolve().parents[3] / "shared" / "data" / "pairs",
+        help="folder of the real image pairs (default: ../shared/data/pairs beside the checkout)",
+    )
     p.set_defaults(func=main)
+
+
+REAL_PAIRS = (
+    ("football", "football_a.jpg", "football_b.jpg"),
+    ("railtracks", "railtracks_a.jpg", "railtracks_b.jpg"),
+    ("carpark", "carpark_a.jpg", "carpark_b.jpg"),
+    ("fusion", "fusion_front.jpg", "fusion_back.jpg"),
+)
+
+
+def overlap_ncc(model_or_pair, ff: np.ndarray, df: np.ndarray) -> float:
+    """Normalised cross-correlation of the two warped grey images over their overlap."""
+    a = cv2.cvtColor(model_or_pair.warp("ff", ff), cv2.COLOR_BGR2GRAY).astype(np.float64)
+    b = cv2.cvtColor(model_or_pair.warp("df", df), cv2.COLOR_BGR2GRAY).astype(np.float64)
+    both = model_or_pair.coverage_mask("ff") & model_or_pair.coverage_mask("df")
+    if both.sum() < 100:
+        return float("nan")
+    x, y = a[both] - a[both].mean(), b[both] - b[both].mean()
+    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+
+def real_pairs(folder, only: str | None = None) -> list[tuple[str, str, str]]:
+    """(pair, ours, global H) NCC over the overlap for the real pairs in ``folder``
+    (or only the pair named ``only``)."""
+    from ..align import canvas_model
+    from ..dlt import apply_homography
+    from ..images import read_image, valid_mask
+
+    out = []
+    for name, a, b in REAL_PAIRS:
+        if not (folder / a).is_file() or only not in (None, name):
+            continue
+        ff, df = (_resized(read_image(folder / f)) for f in (a, b))
+        try:
+            ours = overlap_ncc(Aligner().align(ff, df), ff, df)
+            ours_text = f"{ours:.3f}"
+        except AlignmentError as exc:
+            out.append((name, f"AlignmentError: {str(exc)[:70]}", "-"))
+            continue
+        matches, _ = Aligner().match(ff, df, valid_mask(ff), valid_mask(df))
+        Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
+        try:
+            mesh_ff = MeshWarp.from_function(ff.shape[1::-1], 8, lambda q: q)
+            mesh_df = MeshWarp.from_function(
+                df.shape[1::-1], 8, lambda p, H=Hg: apply_homography(H, p)
+            )
+            reference = canvas_model(mesh_ff, mesh_df, valid_mask(ff), valid_mask(df))
+            global_text = f"{overlap_ncc(reference, ff, df):.3f}"
+        except AlignmentError as exc:
+            global_text = f"degenerate ({str(exc)[:30]})"
+        out.append((name, ours_text, global_text))
+    return out
+
+
+def _resized(image: np.ndarray, width: int = 640) -> np.ndarray:
+    scale = width / image.shape[1]
+    return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
