@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 
 CHROMIUM = "/usr/bin/chromium"
+#: DESIGN.md's flags for WebRTC in headless Chromium, plus loopback ICE candidates (the
+#: service offers only 127.0.0.1 in tests and the bench: no traffic leaves the machine).
 CHROMIUM_FLAGS = [
     "--no-sandbox",
     "--disable-gpu",

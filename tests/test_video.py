@@ -107,6 +107,14 @@ def run(argv) -> int:
     return args.func(args)
 
 
+def stitch_cli(ff, df, out, model=None, quiet=True) -> int:
+    """``telestitch stitch --ff FF --df DF [--model M] -o OUT [--quiet]``."""
+    argv = ["stitch", "--ff", str(ff), "--df", str(df), "-o", str(out)]
+    if model is not None:
+        argv += ["--model", str(model)]
+    return run(argv + (["--quiet"] if quiet else []))
+
+
 def expected_size(model) -> tuple[int, int]:
     w, h = model.canvas_size
     return w + w % 2, h + h % 2
@@ -115,20 +123,7 @@ def expected_size(model) -> tuple[int, int]:
 def test_stitch_command_round_trips_a_recording(recording, capsys):
     d, model = recording
     out = d / "fdf.mp4"
-    code = run(
-        [
-            "stitch",
-            "--ff",
-            str(d / "ff.mp4"),
-            "--df",
-            str(d / "df.mp4"),
-            "--model",
-            str(d / "model.npz"),
-            "-o",
-            str(out),
-            "--quiet",
-        ]
-    )
+    code = stitch_cli(d / "ff.mp4", d / "df.mp4", out, model=d / "model.npz")
     assert code == 0
     assert "fps" in capsys.readouterr().out
     count, size = probe(out)
@@ -149,20 +144,7 @@ def test_stitch_command_round_trips_a_recording(recording, capsys):
 def test_a_stream_that_ends_early_leaves_a_playable_file(recording):
     d, model = recording
     out = d / "short.mp4"
-    code = run(
-        [
-            "stitch",
-            "--ff",
-            str(d / "ff.mp4"),
-            "--df",
-            str(d / "df_short.mp4"),
-            "--model",
-            str(d / "model.npz"),
-            "-o",
-            str(out),
-            "--quiet",
-        ]
-    )
+    code = stitch_cli(d / "ff.mp4", d / "df_short.mp4", out, model=d / "model.npz")
     assert code == 0
     count, size = probe(out)
     assert 6 <= count <= 7 and size == expected_size(model)
@@ -181,20 +163,7 @@ def test_ctrl_c_leaves_a_playable_file(recording, monkeypatch, capsys):
         return real(self, ff, df, out)
 
     monkeypatch.setattr(stitching.Stitcher, "stitch", stitch)
-    code = run(
-        [
-            "stitch",
-            "--ff",
-            str(d / "ff.mp4"),
-            "--df",
-            str(d / "df.mp4"),
-            "--model",
-            str(d / "model.npz"),
-            "-o",
-            str(out),
-            "--quiet",
-        ]
-    )
+    code = stitch_cli(d / "ff.mp4", d / "df.mp4", out, model=d / "model.npz")
     assert code == 130
     assert "interrupted" in capsys.readouterr().err
     count, size = probe(out)
@@ -205,20 +174,7 @@ def test_a_model_for_another_frame_size_is_a_clear_error(recording, tmp_path, ca
     d, _ = recording
     other = synthetic_model(size=(256, 192))
     other.save(tmp_path / "other.npz")
-    code = run(
-        [
-            "stitch",
-            "--ff",
-            str(d / "ff.mp4"),
-            "--df",
-            str(d / "df.mp4"),
-            "--model",
-            str(tmp_path / "other.npz"),
-            "-o",
-            str(tmp_path / "x.mp4"),
-            "--quiet",
-        ]
-    )
+    code = stitch_cli(d / "ff.mp4", d / "df.mp4", tmp_path / "x.mp4", model=tmp_path / "other.npz")
     assert code == 2
     assert "made for 256x192" in capsys.readouterr().err
 
@@ -238,38 +194,11 @@ def real_pair(tmp_path_factory):
 
 def test_images_align_on_the_first_frames_into_an_image_or_a_one_frame_mp4(real_pair, capsys):
     d = real_pair
-    assert (
-        run(
-            [
-                "stitch",
-                "--ff",
-                str(d / "ff.png"),
-                "--df",
-                str(d / "df.png"),
-                "-o",
-                str(d / "fdf.png"),
-            ]
-        )
-        == 0
-    )
+    assert stitch_cli(d / "ff.png", d / "df.png", d / "fdf.png", quiet=False) == 0
     image = cv2.imread(str(d / "fdf.png"))
     assert image is not None and image.shape[0] > 400 and image.shape[1] > 700
     assert "aligned on the first frames" in capsys.readouterr().err
-    assert (
-        run(
-            [
-                "stitch",
-                "--ff",
-                str(d / "ff.png"),
-                "--df",
-                str(d / "df.png"),
-                "-o",
-                str(d / "fdf.mp4"),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert stitch_cli(d / "ff.png", d / "df.png", d / "fdf.mp4", quiet=True) == 0
     count, size = probe(d / "fdf.mp4")
     assert count == 1 and size == (
         image.shape[1] + image.shape[1] % 2,

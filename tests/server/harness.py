@@ -17,23 +17,12 @@ from typing import Any, TypeVar
 import httpx
 import pytest
 
+from server.bench import CHROMIUM, CHROMIUM_FLAGS
+
+__all__ = ["CHROMIUM", "CHROMIUM_FLAGS"]
+
 ROOT = Path(__file__).resolve().parents[2]
-CHROMIUM = "/usr/bin/chromium"
 SYSTEM_PYTHON = "/usr/bin/python3"
-#: DESIGN.md's flags for WebRTC in headless Chromium, plus loopback ICE candidates (the
-#: service offers only 127.0.0.1 in the tests: no traffic leaves the machine).
-CHROMIUM_FLAGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--disable-features=WebRtcHideLocalIpsWithMdns",
-    "--autoplay-policy=no-user-gesture-required",
-    "--allow-loopback-in-peer-connection",
-]
 
 T = TypeVar("T")
 
