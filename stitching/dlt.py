@@ -121,7 +121,7 @@ def moving_dlt(
     sigma: float,
     gamma: float,
     centres_in: str = "src",
-    chunk: int = 256,
+    chunk: int = 96,
 ) -> np.ndarray:
     """Local homographies by Moving DLT (eqs. 6-7), one per row of ``centres``.
 
@@ -144,7 +144,11 @@ def moving_dlt(
     floor = gamma**2
     base = floor * blocks.sum(axis=0)
     reach = sigma * np.sqrt(-np.log(max(gamma, 1e-15)))
-    order = np.lexsort((centres[:, 0], centres[:, 1]))
+    # Square tiles of about `chunk` centres keep each chunk's neighbourhood small.
+    span = np.ptp(centres, axis=0).max() if len(centres) else 1.0
+    side = max(span * np.sqrt(chunk / max(len(centres), 1)), 1.0)
+    tiles = np.floor((centres - centres.min(axis=0)) / side)
+    order = np.lexsort((centres[:, 0], tiles[:, 0], tiles[:, 1]))
     out = np.empty((len(centres), 3, 3))
     for start in range(0, len(centres), chunk):
         idx = order[start : start + chunk]

@@ -100,25 +100,28 @@ class MultiHomographyInliers:
             preference = np.zeros((n, k), np.float32)
             np.put_along_axis(preference, top, 1.0, axis=1)
             batch = min(self.refresh, self.hypotheses - k)
-            samples = [self._guided_sample(preference, m, rng) for _ in range(batch)]
+            samples = [self._guided_sample(preference, top, m, rng) for _ in range(batch)]
             new = transfer_residuals(self._fit(src, dst, samples), src, dst)
             residuals = np.concatenate([residuals, new], axis=1)
         return residuals
 
-    def _guided_sample(self, preference: np.ndarray, m: int, rng) -> np.ndarray:
+    def _guided_sample(self, preference: np.ndarray, top: np.ndarray, m: int, rng) -> np.ndarray:
         n = len(preference)
         chosen = [int(rng.integers(n))]
         weight = np.ones(n)
         for _ in range(self.sample_size - 1):
-            # f(F_i, F_j) of eq. 1 for the last chosen i against every j.
-            weight = weight * (preference @ preference[chosen[-1]]) / m
+            # f(F_i, F_j) of eq. 1 for the last chosen i against every j: only the m columns
+            # of i's own top hypotheses can be shared.
+            weight = weight * preference[:, top[chosen[-1]]].sum(axis=1) / m
             weight[chosen] = 0.0
-            total = weight.sum()
-            if total <= 0:
+            cumulative = np.cumsum(weight)
+            if cumulative[-1] <= 0:
                 weight = np.ones(n)
                 weight[chosen] = 0.0
-                total = weight.sum()
-            chosen.append(int(rng.choice(n, p=weight / total)))
+                cumulative = np.cumsum(weight)
+            # Inverse-CDF draw: rng.choice(p=...) re-validates p on every call.
+            pick = np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")
+            chosen.append(int(min(pick, n - 1)))
         return np.array(chosen)
 
     @staticmethod
