@@ -11,6 +11,7 @@ noisy moving-obstacle sequence with and without the temporal term (eq. 14).
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from dataclasses import dataclass, field
@@ -232,7 +233,54 @@ def main(args) -> int:
                 )
             )
     print_table(rows, args.calls, args.frames, args.repeat, load)
-    return 0 if all(r.passes() for r in rows) else 1
+    ok = all(r.passes() for r in rows)
+    if args.offline:
+        ok &= offline(args.offline, names[0])
+    return 0 if ok else 1
+
+
+def offline(frames: int, rig_name: str, min_fps: float = 30.0) -> bool:
+    """``telestitch stitch`` end to end on a recorded ``frames``-frame 640x480 pair.
+
+    Renders the robot turning slowly in ``rig_name`` to two H.264 files, aligns on the first
+    frame pair (not timed), then times the whole command with ``--model``: decode, pairing,
+    stitching and encode. Prints fps; True when it reaches ``min_fps``.
+    """
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from .. import commands
+    from ..align import align
+    from ..scenes import RIGS, turning_sequence
+    from ..video import VideoWriter
+
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        first = None
+        with (
+            VideoWriter(d / "ff.mp4", (640, 480), 30) as wf,
+            VideoWriter(d / "df.mp4", (640, 480), 30) as wd,
+        ):
+            for ff, df in turning_sequence(RIGS[rig_name], n_frames=frames, deg_per_frame=0.3):
+                first = first or (ff, df)
+                wf.write(ff)
+                wd.write(df)
+        align(*first).save(d / "model.npz")
+        parser = argparse.ArgumentParser()
+        commands.add_stitch_command(parser.add_subparsers())
+        argv = ["stitch", "--ff", str(d / "ff.mp4"), "--df", str(d / "df.mp4")]
+        argv += ["--model", str(d / "model.npz"), "-o", str(d / "fdf.mp4"), "--quiet"]
+        args = parser.parse_args(argv)
+        started = time.perf_counter()
+        code = args.func(args)
+        seconds = time.perf_counter() - started
+    fps = frames / seconds
+    print(
+        f"offline telestitch stitch, {frames} frames 640x480 ({rig_name}), decode + stitch + "
+        f"encode: {seconds:.2f} s = {fps:.1f} fps (need >= {min_fps:g}); exit code {code}"
+    )
+    return code == 0 and fps >= min_fps
 
 
 def add_command(bench_subparsers) -> None:
@@ -248,6 +296,13 @@ def add_command(bench_subparsers) -> None:
         "--size", action="append", help="input size WxH (repeatable; default 640x480 and 1280x720)"
     )
     p.add_argument("--frames", type=int, default=60, help="frames of the obstacle sequence")
+    p.add_argument(
+        "--offline",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time `telestitch stitch` end to end on an N-frame recorded pair (e.g. 300)",
+    )
     p.add_argument("--calls", type=int, default=200, help="timed stitch calls per run")
     p.add_argument(
         "--repeat",
