@@ -167,8 +167,9 @@ def check_residual(model: AlignmentModel, ff_pts: np.ndarray, df_pts: np.ndarray
 def upright_layout(ff_mesh: MeshWarp, df_mesh: MeshWarp) -> tuple[MeshWarp, MeshWarp]:
     """Undo any similarity the warp applied to FF, so FF is upright at its own resolution.
 
-    With ``weight="distance"`` FF is already the identity and this changes nothing; with the
-    paper's u-axis weights FF is warped by R = H Hl^-1 and we map its best similarity back.
+    With the default ``weight="extend"`` FF is already the identity and this changes nothing;
+    with the paper's u-axis weights FF is warped by R = H Hl^-1 and we map its best
+    similarity back.
     """
     grid = MeshWarp.grid(ff_mesh.image_size, ff_mesh.step).reshape(-1, 2)
     placed = ff_mesh.vertices.reshape(-1, 2)

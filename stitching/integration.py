@@ -18,9 +18,12 @@ Two choices, both measured by ``telestitch bench align``:
 - ``weight="u-axis"`` is eq. 9: w = (u - u_m) / (u_M - u_m) along the DF coordinates rotated
   by theta = atan2(h8, h7) of Hg (u grows towards the overlap).
 - ``weight="none"`` is plain APAP: w = 1 everywhere (a reference, not a choice).
-- ``weight="distance"`` keeps w = 1 on the whole overlap and lets it fall smoothly to 0 over
-  ``transition`` DF pixels away from it, in every direction (the fisheye overlaps FF along a
-  curved crescent, not along one axis).
+- ``weight="extend"`` (the default, what the figures chose): Moving DLT on the output of a
+  fitted lens-pair prior wherever that prior reaches FF's frame, so the local homographies
+  follow the lenses past the last correspondence; w = 1 wherever the warp lands inside FF,
+  falling smoothly to 0 over ``transition`` DF pixels outside it in every direction (the
+  fisheye overlaps FF along a curved crescent, not along one axis), towards S. FF is then
+  the identity (R = I).
 """
 
 from __future__ import annotations
@@ -66,7 +69,9 @@ class IntegratedWarp:
     """Builds the DF and FF meshes (in FF pixel coordinates) from DF->FF correspondences.
 
     ``sigma`` (px) and ``gamma`` are the Moving-DLT parameters of eq. 7; ``step`` the mesh
-    cell in px; ``overlap_reach`` how far (DF px) from a correspondence the overlap extends.
+    cell in px; ``support`` (DF px) how near a correspondence a vertex must be for its own
+    local homography when there is no prior; ``prior_reach`` how far beyond FF's frame (as a
+    share of its size) the prior is trusted.
     """
 
     sigma: float = 12.0
@@ -75,7 +80,6 @@ class IntegratedWarp:
     far: str = "similarity"
     weight: str = "extend"
     transition: float = 80.0
-    overlap_reach: float = 24.0
     support: float = 16.0
     prior_reach: float = 0.1
 
@@ -101,7 +105,7 @@ class IntegratedWarp:
             return ff_mesh, MeshWarp(tuple(df_size), self.step, positions)
         Hl = _normalised(moving_dlt(df_pts, ff_pts, centres, self.sigma, self.gamma))
         far_model = Hg if self.far == "global" else fit_similarity(df_pts, ff_pts)
-        w = self._weights(centres, grid.shape[:2], Hl, Hg, df_pts, ff_size, df_valid)
+        w = self._weights(centres, Hg)
         H = w[:, None, None] * Hl + (1.0 - w[:, None, None]) * _normalised(far_model)
         # Beyond the vanishing line of a local homography the blend has no finite image:
         # there the far-field model alone places the vertex.
@@ -180,16 +184,12 @@ class IntegratedWarp:
         ramp = 1.0 - smoothstep(dist.reshape(-1) / self.transition)
         return (similar + ramp[:, None] * D).reshape(grid.shape)
 
-    def _weights(self, centres, shape, Hl, Hg, df_pts, ff_size, df_valid) -> np.ndarray:
+    def _weights(self, centres, Hg) -> np.ndarray:
         if self.weight == "none":
             return np.ones(len(centres))
         if self.weight == "u-axis":
             return _u_axis_weight(centres, Hg)
-        inside = _overlap_vertices(centres, Hl, df_pts, ff_size, self.overlap_reach, df_valid)
-        outside = (~inside).reshape(shape).astype(np.uint8)
-        # Vertex distance (in DF px) to the nearest overlap vertex.
-        dist = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * self.step
-        return 1.0 - smoothstep(dist.reshape(-1) / self.transition)
+        raise ValueError(f"unknown weight {self.weight!r}: 'extend', 'u-axis' or 'none'")
 
     def _reference_mesh(self, df_pts, ff_pts, Hg, far_model, ff_size, _) -> MeshWarp:
         """The FF mesh, warped by R = H Hl^-1 (identity wherever w = 1)."""
@@ -264,27 +264,3 @@ def _u_axis_weight(points: np.ndarray, Hg: np.ndarray) -> np.ndarray:
     theta = np.arctan2(Hg[2, 1], Hg[2, 0])
     u = points[:, 0] * np.cos(theta) + points[:, 1] * np.sin(theta)
     return (u - u.min()) / max(u.max() - u.min(), 1e-9)
-
-
-def _overlap_vertices(centres, Hl, df_pts, ff_size, reach, df_valid) -> np.ndarray:
-    """DF vertices inside the valid DF region, near a correspondence, landing inside FF."""
-    w, h = ff_size
-    local = apply_homography(Hl, centres)
-    lands = (
-        np.isfinite(local).all(1)
-        & (local[:, 0] >= -0.5)
-        & (local[:, 0] <= w - 0.5)
-        & (local[:, 1] >= -0.5)
-        & (local[:, 1] <= h - 0.5)
-    )
-    hh, ww = df_valid.shape
-    xi = np.clip(np.round(centres[:, 0]).astype(int), 0, ww - 1)
-    yi = np.clip(np.round(centres[:, 1]).astype(int), 0, hh - 1)
-    mask = np.zeros((hh, ww), np.uint8)
-    pts = np.clip(np.round(df_pts).astype(int), 0, [ww - 1, hh - 1])
-    mask[pts[:, 1], pts[:, 0]] = 1
-    near = cv2.distanceTransform(1 - mask, cv2.DIST_L2, 3) <= reach
-    # A vertex belongs to the overlap when its cell touches valid DF pixels: the cells on the
-    # fisheye's rim hold the most compressed (and most distant) part of the overlap.
-    grown = cv2.dilate(df_valid.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8) > 0
-    return lands & grown[yi, xi] & near[yi, xi]
