@@ -79,13 +79,21 @@ class FDFTrack(MediaStreamTrack):
         self.hub = hub
         self.on_frame = on_frame
         self._last_seq = 0
-        self._t0 = time.monotonic()
+        self._t0: float | None = None
+        self._last_pts = -1
 
     async def recv(self):  # type: ignore[override]
         frame = await self.hub.next(self._last_seq)
         self._last_seq = frame.seq
         video = frame.video_frame
-        video.pts = int((time.monotonic() - self._t0) * VIDEO_CLOCK)
+        # Timestamps from the capture clock, not from when the encoder asked: the browser's
+        # jitter buffer then spaces the frames as the camera took them instead of bunching
+        # those that reached the encoder late (and dropping one of each bunch on screen).
+        when = frame.captured if frame.captured is not None else time.time()
+        if self._t0 is None:
+            self._t0 = when
+        self._last_pts = max(self._last_pts + 1, int((when - self._t0) * VIDEO_CLOCK))
+        video.pts = self._last_pts
         video.time_base = TIME_BASE
         if self.on_frame is not None:
             self.on_frame(frame)
