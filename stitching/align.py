@@ -38,6 +38,7 @@ class Aligner:
     inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
     warp: IntegratedWarp = field(default_factory=IntegratedWarp)
     densifier: FlowDensifier | None = field(default_factory=FlowDensifier)
+    #: Default: a PrewarpMatcher on ``matcher``.
     rematcher: PrewarpMatcher | None = None
     rematch_rounds: int = 1
     refinements: int = 2
@@ -97,7 +98,7 @@ class Aligner:
         Hg = fit_homography(inl.df, inl.ff)
         ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
         prior = None
-        for _ in range(self.rematch_rounds if self.rematcher else 0):
+        for _ in range(self.rematch_rounds):
             extra = self.rematcher.matches(ff, df, df_mesh, ff_valid, df_valid, ff_features)
             matches, selection = self._select(matches.concat(extra))
             inl = matches.subset(selection.mask)
@@ -107,14 +108,13 @@ class Aligner:
             )
         ff_pts, df_pts = inl.ff, inl.df
         dense = 0
-        warp = self.warp
+        warp = replace(self.warp, sigma=self.dense_sigma)
         for _ in range(self.refinements if self.densifier else 0):
             add_ff, add_df = self.densifier.correspondences(ff, df, df_mesh, ff_valid, df_valid)
             if len(add_ff) == 0:
                 break
             ff_pts = np.concatenate([inl.ff, add_ff])
             df_pts = np.concatenate([inl.df, add_df])
-            warp = replace(self.warp, sigma=self.dense_sigma)
             ff_mesh, df_mesh = warp.build(df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
             # Robust refit: flow vectors the fitted warp cannot explain are outliers.
             gap = np.linalg.norm(df_mesh.map_points(df_pts) - ff_pts, axis=1)
@@ -128,9 +128,7 @@ class Aligner:
         occluded = occluded_in_df(ff, df, df_mesh, df_valid)
         model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid & ~occluded)
         residual = check_residual(model, inl.ff, inl.df)
-        dense_gap = np.linalg.norm(
-            model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1
-        )
+        dense_gap = canvas_gap(model, ff_pts, df_pts)
         model.inlier_matches = (inl.ff.copy(), inl.df.copy())
         model.stats.update(
             matches=len(matches),
@@ -145,16 +143,21 @@ class Aligner:
             dense_residual_px=float(np.sqrt(np.nanmean(dense_gap**2))),
             lens_prior_rms_px=prior.rms if prior is not None else None,
             seconds=time.perf_counter() - started,
-            far_model=warp.far,
-            weight=warp.weight,
+            far_model=self.warp.far,
+            weight=self.warp.weight,
         )
         return model
+
+
+def canvas_gap(model: AlignmentModel, ff_pts: np.ndarray, df_pts: np.ndarray) -> np.ndarray:
+    """|map_ff(p) - map_df(p')| on the canvas (px) per correspondence (NaN off the canvas)."""
+    return np.linalg.norm(model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1)
 
 
 def check_residual(model: AlignmentModel, ff_pts: np.ndarray, df_pts: np.ndarray) -> np.ndarray:
     """Per-correspondence canvas distance |map_ff - map_df| (px); :class:`AlignmentError` when
     its RMS exceeds MAX_RESIDUAL or a correspondence misses the canvas."""
-    gap = np.linalg.norm(model.map_points("df", df_pts) - model.map_points("ff", ff_pts), axis=1)
+    gap = canvas_gap(model, ff_pts, df_pts)
     rms = float(np.sqrt(np.mean(gap**2)))
     if not np.isfinite(rms) or rms > MAX_RESIDUAL:
         raise AlignmentError(

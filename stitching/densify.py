@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .features import Matches, SiftMatcher
-from .mesh import MeshWarp
+from .mesh import MeshWarp, resample, sample
 
 
 @dataclass(frozen=True)
@@ -53,10 +53,7 @@ class FlowDensifier:
         """Correspondences from DIS flow between DF and FF resampled into DF's frame."""
         h, w = df.shape[:2]
         fh, fw = ff.shape[:2]
-        ys, xs = np.mgrid[0:h, 0:w]
-        pos = df_mesh.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
-        pos = np.nan_to_num(pos, nan=-10.0).reshape(h, w, 2).astype(np.float32)
-        map_x, map_y = np.ascontiguousarray(pos[..., 0]), np.ascontiguousarray(pos[..., 1])
+        map_x, map_y = df_mesh.forward_maps()
         inside = (map_x >= 0) & (map_x <= fw - 1) & (map_y >= 0) & (map_y <= fh - 1)
         gy, gx = np.mgrid[0 : h : self.df_spacing, 0 : w : self.df_spacing]
         ff_pts, df_pts = self._track(
@@ -92,7 +89,7 @@ class FlowDensifier:
         ]
         return self._track(
             cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY),
-            ff_valid & (map_x >= 0),
+            ff_valid,
             df,
             df_valid,
             map_x,
@@ -110,11 +107,8 @@ class FlowDensifier:
         inside the overlap again.
         """
         h, w = frame.shape
-        warped = cv2.remap(
-            cv2.cvtColor(other, cv2.COLOR_BGR2GRAY), map_x, map_y, cv2.INTER_LINEAR, borderValue=0
-        )
-        seen = cv2.remap(other_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
-        overlap = (seen & frame_valid).astype(np.uint8)
+        warped, shown = resample(cv2.cvtColor(other, cv2.COLOR_BGR2GRAY), other_valid, map_x, map_y)
+        overlap = (shown & frame_valid).astype(np.uint8)
         overlap = cv2.erode(overlap, np.ones((3, 3), np.uint8), iterations=margin) > 0
         if overlap.sum() < 100:
             return np.zeros((0, 2)), np.zeros((0, 2))
@@ -126,16 +120,13 @@ class FlowDensifier:
         keep = overlap[ys, xs]
         xs, ys = xs[keep], ys[keep]
         f = forward[ys, xs]
-        # 1 x N maps: cv2.remap refuses maps of more than 32767 rows.
-        tx = (xs + f[:, 0]).astype(np.float32)[None, :]
-        ty = (ys + f[:, 1]).astype(np.float32)[None, :]
-        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR)[0]
-        consistent = np.linalg.norm(f + back, axis=1) < self.consistency
-        other_x = cv2.remap(map_x, tx, ty, cv2.INTER_LINEAR)[0]
-        other_y = cv2.remap(map_y, tx, ty, cv2.INTER_LINEAR)[0]
+        tx = (xs + f[:, 0]).astype(np.float32)
+        ty = (ys + f[:, 1]).astype(np.float32)
+        consistent = np.linalg.norm(f + sample(backward, tx, ty), axis=1) < self.consistency
+        other_x, other_y = sample(map_x, tx, ty), sample(map_y, tx, ty)
         landed = overlap[
-            np.clip(np.round(ty[0]).astype(int), 0, h - 1),
-            np.clip(np.round(tx[0]).astype(int), 0, w - 1),
+            np.clip(np.round(ty).astype(int), 0, h - 1),
+            np.clip(np.round(tx).astype(int), 0, w - 1),
         ]
         good = consistent & landed & (other_x >= 0) & (other_y >= 0)
         frame_pts = np.stack([xs[good], ys[good]], axis=1).astype(np.float64)
@@ -167,9 +158,8 @@ class PrewarpMatcher:
     ) -> Matches:
         h, w = ff.shape[:2]
         map_x, map_y = df_mesh.inverse_maps((w, h), df_valid)
-        warped = cv2.remap(df, map_x, map_y, cv2.INTER_LINEAR, borderValue=0)
-        seen = cv2.remap(df_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
-        overlap = seen & (map_x >= 0) & ff_valid
+        warped, shown = resample(df, df_valid, map_x, map_y)
+        overlap = shown & ff_valid
         if overlap.sum() < 100:
             return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
         pts, desc = self.matcher.detect(
@@ -177,10 +167,8 @@ class PrewarpMatcher:
         )
         ff_pts, ff_desc = ff_features
         found = self.matcher.match_descriptors(ff_pts, ff_desc, pts, desc, radius=self.radius)
-        x = found.df[:, 0:1].astype(np.float32)
-        y = found.df[:, 1:2].astype(np.float32)
-        df_x = cv2.remap(map_x, x, y, cv2.INTER_LINEAR)[:, 0]
-        df_y = cv2.remap(map_y, x, y, cv2.INTER_LINEAR)[:, 0]
+        x, y = found.df[:, 0], found.df[:, 1]
+        df_x, df_y = sample(map_x, x, y), sample(map_y, x, y)
         ok = (df_x >= 0) & (df_y >= 0)
         df_pts = np.stack([df_x, df_y], axis=1).astype(np.float64)
         return Matches(found.ff[ok], df_pts[ok], found.score[ok])

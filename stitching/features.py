@@ -56,13 +56,6 @@ class SiftMatcher:
         points = np.array([k.pt for k in keypoints], dtype=np.float64)
         return points, descriptors.astype(np.float32)
 
-    def match(
-        self, ff: np.ndarray, df: np.ndarray, ff_mask: np.ndarray, df_mask: np.ndarray
-    ) -> Matches:
-        ff_pts, ff_desc = self.detect(ff, ff_mask)
-        df_pts, df_desc = self.detect(df, df_mask)
-        return self.match_descriptors(ff_pts, ff_desc, df_pts, df_desc)
-
     def match_descriptors(
         self,
         ff_pts: np.ndarray,

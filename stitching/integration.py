@@ -113,27 +113,25 @@ class IntegratedWarp:
         lost = ~np.isfinite(positions).all(axis=1)
         positions[lost] = apply_homography(_normalised(far_model), centres[lost])
         df_mesh = MeshWarp(tuple(df_size), self.step, positions.reshape(grid.shape))
-        ff_mesh = self._reference_mesh(df_pts, ff_pts, Hg, far_model, ff_size, df_pts)
+        ff_mesh = self._reference_mesh(df_pts, ff_pts, Hg, far_model, ff_size)
         return ff_mesh, df_mesh
 
     def _extended(self, df_pts, ff_pts, grid, ff_size, df_valid, prior) -> np.ndarray:
-        """DF vertex positions: Moving DLT where correspondences are, a smooth extension of its
-        displacement from the similarity S over the rest of the overlap, and S far from it.
+        """DF vertex positions: Moving DLT where it is trusted, a smooth extension of its
+        displacement from the similarity S elsewhere, and S far from the overlap.
 
-        With D(p) = Hl(p) p - S p on the vertices that have correspondences within
-        ``support`` px, D is extended to every vertex by multi-scale normalised Gaussian
-        convolution (bounded and smooth, unlike a local homography extrapolated past its
-        data), and the position is S p + r(p) D(p), where r = 1 on the overlap and falls
-        smoothly to 0 over ``transition`` DF px outside it (the eq. 8 weight w, measured as a
-        distance from the overlap instead of along one axis).
+        With a ``prior`` the local homographies map the prior's output to FF and are trusted
+        at every vertex the prior places near FF's frame; without one, at the vertices with a
+        correspondence within ``support`` px. On those vertices D(p) = Hl(p) p - S p; D is
+        extended to the others by first-order normalised convolution (bounded and smooth,
+        unlike a local homography extrapolated past its data), and the position is
+        S p + r(p) D(p), where r = 1 where the warp lands inside FF and falls smoothly to 0
+        over ``transition`` DF px outside it (the eq. 8 weight w, measured as a distance from
+        the overlap instead of along one axis).
         """
         shape = grid.shape[:2]
         centres = grid.reshape(-1, 2)
         h, w = df_valid.shape
-        seeds = np.ones((h, w), np.uint8)
-        pts = np.clip(np.round(df_pts).astype(int), 0, [w - 1, h - 1])
-        seeds[pts[:, 1], pts[:, 0]] = 0
-        to_data = cv2.distanceTransform(seeds, cv2.DIST_L2, 3)
         xi = np.clip(np.round(centres[:, 0]).astype(int), 0, w - 1)
         yi = np.clip(np.round(centres[:, 1]).astype(int), 0, h - 1)
         if prior is not None:
@@ -157,6 +155,10 @@ class IntegratedWarp:
             )
             local = apply_homography(Hl, at[supported])
         else:
+            seeds = np.ones((h, w), np.uint8)
+            pts = np.clip(np.round(df_pts).astype(int), 0, [w - 1, h - 1])
+            seeds[pts[:, 1], pts[:, 0]] = 0
+            to_data = cv2.distanceTransform(seeds, cv2.DIST_L2, 3)
             supported = np.flatnonzero(to_data[yi, xi] <= self.support)
             Hl = moving_dlt(df_pts, ff_pts, centres[supported], self.sigma, self.gamma)
             local = apply_homography(Hl, centres[supported])
@@ -191,7 +193,7 @@ class IntegratedWarp:
             return _u_axis_weight(centres, Hg)
         raise ValueError(f"unknown weight {self.weight!r}: 'extend', 'u-axis' or 'none'")
 
-    def _reference_mesh(self, df_pts, ff_pts, Hg, far_model, ff_size, _) -> MeshWarp:
+    def _reference_mesh(self, df_pts, ff_pts, Hg, far_model, ff_size) -> MeshWarp:
         """The FF mesh, warped by R = H Hl^-1 (identity wherever w = 1)."""
         grid = MeshWarp.grid(ff_size, self.step)
         q = grid.reshape(-1, 2)

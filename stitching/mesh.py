@@ -104,6 +104,15 @@ class MeshWarp:
 
         return split(v), split(g)
 
+    def forward_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Float32 (H, W) ``map_x, map_y`` of the image: where each of its pixels lands on the
+        canvas (-10 where the warp has no finite image)."""
+        w, h = self.image_size
+        ys, xs = np.mgrid[0:h, 0:w]
+        pos = self.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
+        pos = np.nan_to_num(pos, nan=-10.0).reshape(h, w, 2).astype(np.float32)
+        return np.ascontiguousarray(pos[..., 0]), np.ascontiguousarray(pos[..., 1])
+
     def inverse_maps(
         self, canvas_size: tuple[int, int], source_valid: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -146,3 +155,26 @@ def _touches_mask(image_tri: np.ndarray, mask: np.ndarray, step: float) -> np.nd
     x = np.clip(np.round(image_tri[..., 0]).astype(int), 0, w - 1)
     y = np.clip(np.round(image_tri[..., 1]).astype(int), 0, h - 1)
     return grown[y, x].any(axis=1).astype(bool)
+
+
+def resample(
+    image: np.ndarray, valid: np.ndarray, map_x: np.ndarray, map_y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` resampled (bilinear, black outside) by float32 maps, and where it is shown.
+
+    The second array is (H, W) bool: the map points at a pixel of ``valid`` (nearest), and
+    is not the -1 (or other negative) "nothing here" value of :meth:`MeshWarp.inverse_maps`.
+    """
+    warped = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderValue=0)
+    seen = cv2.remap(valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
+    return warped, seen & (map_x >= 0)
+
+
+def sample(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear values of ``image`` at the (N,) points (x, y): (N,) or (N, C).
+
+    The points go in as one 1 x N map: cv2.remap refuses maps of more than 32767 rows.
+    """
+    mx = np.asarray(x, np.float32).reshape(1, -1)
+    my = np.asarray(y, np.float32).reshape(1, -1)
+    return cv2.remap(image, mx, my, cv2.INTER_LINEAR)[0]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .mesh import MeshWarp
+from .mesh import MeshWarp, resample
 
 
 def occluded_in_df(
@@ -36,12 +36,9 @@ def occluded_in_df(
     h, w = ff.shape[:2]
     map_x, map_y = df_mesh.inverse_maps((w, h), df_valid)
     ff_gray = cv2.GaussianBlur(cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY), (0, 0), 2).astype(np.float32)
-    df_gray = cv2.cvtColor(df, cv2.COLOR_BGR2GRAY)
-    warped = cv2.GaussianBlur(
-        cv2.remap(df_gray, map_x, map_y, cv2.INTER_LINEAR, borderValue=0), (0, 0), 2
-    ).astype(np.float32)
-    seen = cv2.remap(df_valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
-    overlap = cv2.erode((seen & (map_x >= 0)).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    warped, shown = resample(cv2.cvtColor(df, cv2.COLOR_BGR2GRAY), df_valid, map_x, map_y)
+    warped = cv2.GaussianBlur(warped, (0, 0), 2).astype(np.float32)
+    overlap = cv2.erode(shown.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
     dh, dw = df.shape[:2]
     if overlap.sum() < 100:
         return np.zeros((dh, dw), bool)
@@ -59,16 +56,12 @@ def occluded_in_df(
     if not bad.any():
         return np.zeros((dh, dw), bool)
     # Back to DF pixels: where each DF pixel lands in FF's frame.
-    ys, xs = np.mgrid[0:dh, 0:dw]
-    pos = df_mesh.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
-    pos = np.nan_to_num(pos, nan=-1.0).reshape(dh, dw, 2).astype(np.float32)
+    fx, fy = df_mesh.forward_maps()
     grown = cv2.dilate(bad.astype(np.uint8), np.ones((7, 7), np.uint8))
-    drop = cv2.remap(grown, pos[..., 0].copy(), pos[..., 1].copy(), cv2.INTER_NEAREST)
+    drop = cv2.remap(grown, fx, fy, cv2.INTER_NEAREST)
     # An occluder is one solid region: close the gaps its plain surface left undetected,
     # but only where DF lands inside FF's frame (outside it DF is all there is).
-    in_ff = (
-        (pos[..., 0] >= 0) & (pos[..., 0] <= w - 1) & (pos[..., 1] >= 0) & (pos[..., 1] <= h - 1)
-    )
+    in_ff = (fx >= 0) & (fx <= w - 1) & (fy >= 0) & (fy <= h - 1)
     drop = cv2.morphologyEx(drop, cv2.MORPH_CLOSE, np.ones((31, 31), np.uint8)) > 0
     return drop & in_ff & df_valid
 
