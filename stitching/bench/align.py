@@ -17,8 +17,10 @@ import cv2
 import numpy as np
 
 from .. import quality
-from ..align import Aligner
+from ..align import Aligner, canvas_model
+from ..dlt import apply_homography
 from ..errors import AlignmentError
+from ..images import read_image, valid_mask
 from ..integration import IntegratedWarp
 from ..mesh import MeshWarp
 
@@ -83,38 +85,40 @@ def measure(rig_name: str, method: str, mapper, pair, seconds: float) -> Row:
     )
 
 
+def global_homography(matches, ff_size, df_size) -> quality.MeshPair | None:
+    """The reference warp: FF as it is, DF by one SIFT + MAGSAC homography (None if MAGSAC
+    finds none)."""
+    Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
+    if Hg is None:
+        return None
+    return quality.MeshPair(
+        MeshWarp.from_function(ff_size, 8, lambda q: q),
+        MeshWarp.from_function(df_size, 8, lambda p: apply_homography(Hg, p)),
+    )
+
+
 def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
     """The global-homography and plain-APAP rows, on our putative matches."""
-    from ..images import valid_mask
-
     ff_valid, df_valid = valid_mask(pair.ff), valid_mask(pair.df)
     matches, selection = aligner.match(pair.ff, pair.df, ff_valid, df_valid)
     ff_size = pair.ff.shape[1::-1]
     df_size = pair.df.shape[1::-1]
-    identity = MeshWarp.from_function(ff_size, 8, lambda q: q)
     rows = []
     t = time.perf_counter()
-    Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
+    reference = global_homography(matches, ff_size, df_size)
     seconds = time.perf_counter() - t
-    if Hg is None:
+    if reference is None:
         rows.append(Row(rig_name, "global H (MAGSAC)", error="MAGSAC found no homography"))
     else:
-        from ..dlt import apply_homography
-
-        df_mesh = MeshWarp.from_function(df_size, 8, lambda p, H=Hg: apply_homography(H, p))
-        rows.append(
-            measure(
-                rig_name, "global H (MAGSAC)", quality.MeshPair(identity, df_mesh), pair, seconds
-            )
-        )
+        rows.append(measure(rig_name, "global H (MAGSAC)", reference, pair, seconds))
     inl = matches.subset(selection.mask)
     t = time.perf_counter()
-    apap = IntegratedWarp(weight="none")
-    _, df_mesh = apap.build(inl.df, inl.ff, None, df_size, ff_size, df_valid)
-    seconds = time.perf_counter() - t
-    rows.append(
-        measure(rig_name, "APAP (MDLT)", quality.MeshPair(identity, df_mesh), pair, seconds)
+    # weight="none": w = 1 everywhere, FF stays the identity.
+    apap = quality.MeshPair(
+        *IntegratedWarp(weight="none").build(inl.df, inl.ff, None, df_size, ff_size, df_valid)
     )
+    seconds = time.perf_counter() - t
+    rows.append(measure(rig_name, "APAP (MDLT)", apap, pair, seconds))
     return rows
 
 
@@ -220,10 +224,6 @@ def overlap_ncc(model_or_pair, ff: np.ndarray, df: np.ndarray) -> float:
 def real_pairs(folder, only: str | None = None) -> list[tuple[str, str, str]]:
     """(pair, ours, global H) NCC over the overlap for the real pairs in ``folder``
     (or only the pair named ``only``)."""
-    from ..align import canvas_model
-    from ..dlt import apply_homography
-    from ..images import read_image, valid_mask
-
     out = []
     for name, a, b in REAL_PAIRS:
         if not (folder / a).is_file() or only not in (None, name):
@@ -236,16 +236,15 @@ def real_pairs(folder, only: str | None = None) -> list[tuple[str, str, str]]:
             out.append((name, f"AlignmentError: {str(exc)[:70]}", "-"))
             continue
         matches, _ = Aligner().match(ff, df, valid_mask(ff), valid_mask(df))
-        Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
-        try:
-            mesh_ff = MeshWarp.from_function(ff.shape[1::-1], 8, lambda q: q)
-            mesh_df = MeshWarp.from_function(
-                df.shape[1::-1], 8, lambda p, H=Hg: apply_homography(H, p)
-            )
-            reference = canvas_model(mesh_ff, mesh_df, valid_mask(ff), valid_mask(df))
-            global_text = f"{overlap_ncc(reference, ff, df):.3f}"
-        except AlignmentError as exc:
-            global_text = f"degenerate ({str(exc)[:30]})"
+        meshes = global_homography(matches, ff.shape[1::-1], df.shape[1::-1])
+        if meshes is None:
+            global_text = "MAGSAC found no homography"
+        else:
+            try:
+                reference = canvas_model(meshes.ff, meshes.df, valid_mask(ff), valid_mask(df))
+                global_text = f"{overlap_ncc(reference, ff, df):.3f}"
+            except AlignmentError as exc:
+                global_text = f"degenerate ({str(exc)[:30]})"
         out.append((name, ours_text, global_text))
     return out
 
