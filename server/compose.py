@@ -6,8 +6,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stitching import AlignmentModel
-
 BANNER_BG = (0, 0, 170)  # BGR dark red
 BANNER_FG = (255, 255, 255)
 
@@ -37,26 +35,6 @@ def to_size(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     # INTER_AREA only where bilinear would alias (below half size); it is several times slower.
     area = size[0] * 2 <= image.shape[1]
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
-
-
-class Compositor:
-    """Places one camera alone on the model's canvas (cached remap tables of the model)."""
-
-    def __init__(self, model: AlignmentModel) -> None:
-        self.model = model
-        self.tables = {name: model.tables(name) for name in ("ff", "df")}
-        w, h = model.canvas_size
-        self._canvas = np.zeros((h, w, 3), np.uint8)
-
-    def alone(self, name: str, image: np.ndarray) -> np.ndarray:
-        """A new canvas showing only camera ``name``'s image (already at the model's size)."""
-        t = self.tables[name]
-        canvas = self._canvas.copy()
-        x0, y0, x1, y1 = t.roi
-        roi = canvas[y0:y1, x0:x1]
-        warped = t.warp(image)
-        np.copyto(roi, warped, where=t.mask[..., None])
-        return canvas
 
 
 def preview(ff: np.ndarray | None, df: np.ndarray | None, width: int) -> np.ndarray:

@@ -92,7 +92,6 @@ class LoadedModel:
     path: str
     model: Any
     stitcher: Any
-    compositor: Any
     sizes: dict[str, tuple[int, int]]
     out_size: tuple[int, int]
 
@@ -101,11 +100,10 @@ def load_model(path: str, model_id: str, layout: Layout, sample: dict | None) ->
     """Load the model, build its Stitcher and check it on ``sample`` frames (or black ones)."""
     import stitching
 
-    from .compose import Compositor, fit_size, to_size
+    from .compose import fit_size, to_size
 
     model = stitching.AlignmentModel.load(path)
     stitcher = stitching.Stitcher(model)
-    compositor = Compositor(model)
     sizes = {n: tuple(model.image_size(n)) for n in NAMES}
     # Check: one stitch of the newest frames (or black frames) of the model's size.
     frames = {}
@@ -118,9 +116,7 @@ def load_model(path: str, model_id: str, layout: Layout, sample: dict | None) ->
     if out.shape != (h, w, 3):
         raise ValueError(f"the new model stitches {out.shape}, expected {(h, w, 3)}")
     stitcher = stitching.Stitcher(model)  # fresh temporal state for the stream
-    return LoadedModel(
-        model_id, path, model, stitcher, compositor, sizes, fit_size((w, h), layout.output_max)
-    )
+    return LoadedModel(model_id, path, model, stitcher, sizes, fit_size((w, h), layout.output_max))
 
 
 class _Worker:
@@ -207,7 +203,8 @@ class _Worker:
             self.sample = {"ff": ff, "df": df}
         elif m is not None and present:
             n = present[0]
-            frame = m.compositor.alone(n, to_size(images[n], m.sizes[n]))
+            # One camera alone in its place on the canvas (black elsewhere).
+            frame = m.model.warp(n, to_size(images[n], m.sizes[n]))
             mode = f"{n}-only"
         elif present:
             width = lay.process_width or max(images[n].shape[1] for n in present)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from server.compose import Compositor, banner, fit_size, preview, to_size
+from server.compose import banner, fit_size, preview, to_size
 from server.pairing import Pairer
 from server.settings import CameraSpec
 from server.sources import CameraFeed, CameraState
@@ -22,10 +22,9 @@ def test_fit_size_shrinks_only_and_keeps_even_sides():
 
 def test_one_camera_alone_in_its_place(carpark_model, carpark):
     ff, df = carpark
-    comp = Compositor(carpark_model)
     w, h = carpark_model.canvas_size
     for name, image in (("ff", ff), ("df", df)):
-        alone = comp.alone(name, image)
+        alone = carpark_model.warp(name, image)  # what the worker shows in one-camera mode
         assert alone.shape == (h, w, 3)
         t = carpark_model.tables(name)
         x0, y0, x1, y1 = t.roi
