@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from .alignment import AlignmentBusy
+from .control.api import router as control_router
 from .metrics import CONTENT_TYPE, Metrics
 from .service import Service
 from .settings import Settings
@@ -160,10 +161,10 @@ def create_app(
             raise HTTPException(400, str(exc)) from None
         return Answer(**answer)
 
-    for router in routers:
+    static = web_dir(settings)
+    for router in (control_router(svc.teleop, static), *routers):
         app.include_router(router)
 
-    static = web_dir(settings)
     if static is not None:
         app.mount("/", StaticFiles(directory=static, html=True), name="web")
     else:

@@ -12,6 +12,8 @@ from collections import deque
 from typing import Any
 
 from .alignment import AlignmentManager
+from .control.teleop import Teleop
+from .demo import DEFAULT_RIG
 from .pairing import Pairer
 from .settings import Settings
 from .sources import CameraFeed, FrameBus, PoseProvider, Source, make_sources
@@ -24,14 +26,23 @@ log = logging.getLogger(__name__)
 HEALTH_MAX_FRAME_AGE_S = 5.0
 
 
+def demo_rig(settings: Settings) -> str | None:
+    """The demo rig when both cameras are the same demo rig (its ground plane is known)."""
+    rigs = {spec.target or DEFAULT_RIG for spec in settings.cameras.values() if spec.kind == "demo"}
+    all_demo = all(spec.kind == "demo" for spec in settings.cameras.values())
+    return rigs.pop() if all_demo and len(rigs) == 1 else None
+
+
 class Service:
     def __init__(self, settings: Settings, pose: PoseProvider | None = None) -> None:
         self.settings = settings
         self.started = time.time()
         self.bus = FrameBus()
+        self.teleop = Teleop(settings, lambda: self.alignment.current, demo_rig(settings))
         self.feeds: dict[str, CameraFeed]
         self.sources: list[Source]
-        self.feeds, self.sources = make_sources(settings, self.bus, pose)
+        # The demo cameras render from the robot driver's pose: driving moves the view.
+        self.feeds, self.sources = make_sources(settings, self.bus, pose or self.teleop.driver.pose)
         self.pairer = Pairer(self.feeds, settings.stale_after_s)
         self.hub = FrameHub()
         self.worker = WorkerClient(
@@ -92,9 +103,11 @@ class Service:
         self.worker.start()
         self.webrtc.start()
         await self.alignment.start()
+        await self.teleop.start()
         log.info("telestitch: cameras ff=%s df=%s", self.settings.ff, self.settings.df)
 
     async def stop(self) -> None:
+        await self.teleop.stop()
         await self.webrtc.close()
         await self.alignment.close()
         for source in self.sources:
@@ -153,6 +166,8 @@ class Service:
                 "age_s": None if latest is None else round(time.time() - latest.published, 3),
             },
             "viewers": self.webrtc.connected,
+            "robot": self.teleop.hub.robot_status(),
+            "control": self.teleop.hub.status(),
             "model": a["model"],
             "alignment": {"notice": a["notice"], "job": a["job"]},
             "latency": {

@@ -17,7 +17,14 @@ from pathlib import Path
 from typing import Any, Literal
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
@@ -196,6 +203,49 @@ class Settings(BaseSettings):
         "interfaces but loopback; 127.0.0.1 for a browser on the same machine)",
     )
 
+    # Teleoperation
+    driver: Literal["sim", "rosbridge"] = Field(
+        "sim",
+        description="Robot driver: sim (a simulated robot; the demo cameras follow it) or "
+        "rosbridge (geometry_msgs/Twist through a rosbridge websocket)",
+    )
+    token: SecretStr | None = Field(
+        None,
+        description="Token an operator needs to drive (the page takes it once from ?token=); "
+        "unset: anyone who can open the page drives, and the server warns at start",
+    )
+    view_requires_token: bool = Field(
+        False, description="Watching needs the token too (default: anyone may watch)"
+    )
+    allowed_origins: list[str] = Field(
+        [],
+        description="Web origins besides the server's own allowed to open the control "
+        'websocket, e.g. ["https://robots.example.org"]',
+    )
+    max_linear: float = Field(0.5, gt=0, le=5, description="Largest forward speed (m/s)")
+    max_angular: float = Field(1.2, gt=0, le=10, description="Largest turn rate (rad/s)")
+    max_linear_accel: float = Field(
+        1.0, gt=0, le=20, description="Largest forward acceleration (m/s^2)"
+    )
+    max_angular_accel: float = Field(
+        3.0, gt=0, le=50, description="Largest turn acceleration (rad/s^2)"
+    )
+    deadman_s: float = Field(
+        0.3,
+        gt=0,
+        le=5,
+        description="The robot stops when the driver sends no drive or heartbeat for this long",
+    )
+    max_goal_m: float = Field(
+        5.0, gt=0, le=50, description="Farthest floor point tap-to-go drives to (m)"
+    )
+    rosbridge_url: str = Field(
+        "ws://127.0.0.1:9090", description="The rosbridge websocket (driver rosbridge)"
+    )
+    rosbridge_topic: str = Field(
+        "/cmd_vel", description="The geometry_msgs/Twist topic to publish (driver rosbridge)"
+    )
+
     # Service
     host: str = Field("0.0.0.0", description="Address the HTTP server listens on")
     port: int = Field(8080, ge=1, le=65535, description="HTTP port")
@@ -213,6 +263,25 @@ class Settings(BaseSettings):
     def _check_camera(cls, value: str) -> str:
         parse_camera_uri(value)
         return value.strip()
+
+    @field_validator("token", mode="before")
+    @classmethod
+    def _empty_token(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("rosbridge_url")
+    @classmethod
+    def _check_rosbridge(cls, value: str) -> str:
+        if not value.startswith(("ws://", "wss://")):
+            raise ValueError(f"{value!r} is not a websocket URL (ws://HOST:PORT)")
+        return value
+
+    @field_validator("rosbridge_topic")
+    @classmethod
+    def _check_topic(cls, value: str) -> str:
+        if not value.startswith("/") or any(c.isspace() for c in value):
+            raise ValueError(f"{value!r} is not a ROS topic name like /cmd_vel")
+        return value
 
     @field_validator("state_dir")
     @classmethod

@@ -1,0 +1,219 @@
+"""The ground plane: a homography from FDF video pixels to floor points, so that a tap on
+the video becomes a place to drive to.
+
+``H`` maps a video pixel ``(u, v, 1)`` to the floor point ``(x, y, 1)`` (up to scale) in the
+robot frame: ``x`` metres forward, ``y`` metres to the left, at the pose the robot has when the
+tap is made. The line ``h3 . (u, v, 1) = 0`` is the horizon: pixels on the far side of it (or
+on it) see no floor. ``H`` is set once from four or more floor points with known positions
+(``PUT /api/ground``, ``telestitch ground``) and kept in the state directory; the demo derives
+it from its virtual rig.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .messages import ProtocolError
+
+GROUND_FILE = "ground.json"
+#: A floor point must be seen this far (``w``) on the near side of the horizon.
+HORIZON_MARGIN = 1e-9
+
+
+class FloorPoint(BaseModel):
+    """One calibration point: video pixel ``(u, v)`` and the floor point it shows, ``x``
+    metres ahead of the robot and ``y`` metres to its left."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    u: float = Field(ge=0, le=8192)
+    v: float = Field(ge=0, le=8192)
+    x: float = Field(ge=-50, le=50)
+    y: float = Field(ge=-50, le=50)
+
+
+class GroundPoints(BaseModel):
+    """``PUT /api/ground``: four or more floor points, no three of them in a line."""
+
+    model_config = ConfigDict(extra="forbid")
+    points: list[FloorPoint] = Field(min_length=4, max_length=64)
+    video_size: tuple[int, int] | None = Field(
+        None, description="(width, height) of the video the pixels are in (default: current)"
+    )
+
+
+class GroundError(ValueError):
+    """Points from which no ground homography can be made."""
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    homography: np.ndarray  # 3x3, video pixel -> robot-frame floor point
+    video_size: tuple[int, int]
+    source: str  # "demo:RIG", "set" (PUT / CLI)
+    rms_m: float = 0.0  # fit residual over the points it was made from, metres
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.homography, np.float64)
+        if h.shape != (3, 3) or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-15:
+            raise GroundError("the ground homography must be a finite, invertible 3x3 matrix")
+
+    @classmethod
+    def fit(
+        cls,
+        pixels: np.ndarray,
+        floor: np.ndarray,
+        video_size: tuple[int, int],
+        source: str,
+    ) -> GroundPlane:
+        """Least-squares homography (normalised DLT) from ``(N, 2)`` video pixels to ``(N, 2)``
+        floor points in metres, N >= 4, oriented so that ``w > 0`` on the floor side."""
+        pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
+        floor = np.asarray(floor, np.float64).reshape(-1, 2)
+        if len(pixels) < 4 or len(pixels) != len(floor):
+            raise GroundError("a ground homography needs four or more point pairs")
+        h, _ = cv2.findHomography(pixels, floor, 0)
+        if h is None:
+            raise GroundError("no homography fits these points")
+        w = np.c_[pixels, np.ones(len(pixels))] @ h[2]
+        if np.all(w < 0):
+            h = -h
+        elif not np.all(w > 0):
+            raise GroundError("the points lie on both sides of the horizon: check them")
+        plane = cls(h, (int(video_size[0]), int(video_size[1])), source)
+        err = plane.floor_points(pixels) - floor
+        rms = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+        return cls(h, plane.video_size, source, rms)
+
+    def floor_points(self, pixels: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` video pixels -> ``(N, 2)`` floor points (metres); NaN at or above the
+        horizon."""
+        p = np.c_[np.asarray(pixels, np.float64).reshape(-1, 2), np.ones(len(pixels))]
+        q = p @ self.homography.T
+        w = q[:, 2]
+        out = q[:, :2] / np.where(w > HORIZON_MARGIN, w, np.nan)[:, None]
+        return out
+
+    def to_floor(self, u: float, v: float, max_distance_m: float) -> tuple[float, float]:
+        """The floor point a tap at ``(u, v)`` shows; :class:`ProtocolError` ``above_horizon``
+        or ``too_far`` when it is not a place to drive to."""
+        x, y = self.floor_points(np.array([[u, v]]))[0]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ProtocolError(
+                "above_horizon", "that point is at or above the horizon: tap the floor", "goto"
+            )
+        distance = math.hypot(x, y)
+        if distance > max_distance_m:
+            raise ProtocolError(
+                "too_far",
+                f"that floor point is {distance:.1f} m away (the limit is {max_distance_m:g} m)",
+                "goto",
+            )
+        return float(x), float(y)
+
+    def to_pixels(self, floor: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` robot-frame floor points -> video pixels (NaN where not in view)."""
+        inv = np.linalg.inv(self.homography)
+        p = np.c_[np.asarray(floor, np.float64).reshape(-1, 2), np.ones(len(floor))] @ inv.T
+        # On the floor side the homogeneous scale of the forward map is positive.
+        w = p[:, 2]
+        pix = p[:, :2] / np.where(np.abs(w) > 1e-12, w, np.nan)[:, None]
+        back = np.c_[pix, np.ones(len(pix))] @ self.homography[2]
+        pix[~(back > HORIZON_MARGIN)] = np.nan
+        vw, vh = self.video_size
+        inside = (pix[:, 0] >= 0) & (pix[:, 0] <= vw) & (pix[:, 1] >= 0) & (pix[:, 1] <= vh)
+        pix[~inside] = np.nan
+        return pix
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "homography": self.homography.tolist(),
+            "video_size": list(self.video_size),
+            "source": self.source,
+            "rms_m": round(self.rms_m, 4),
+        }
+
+    def save(self, state_dir: Path) -> Path:
+        path = Path(state_dir) / GROUND_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.as_dict(), indent=1))
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, state_dir: Path) -> GroundPlane | None:
+        """The saved ground plane, None when there is none; GroundError when it is broken."""
+        path = Path(state_dir) / GROUND_FILE
+        if not path.is_file():
+            return None
+        try:
+            data = json.loads(path.read_text())
+            return cls(
+                np.asarray(data["homography"], np.float64),
+                tuple(int(v) for v in data["video_size"]),  # type: ignore[arg-type]
+                str(data.get("source", "set")),
+                float(data.get("rms_m", 0.0)),
+            )
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise GroundError(f"{path} is not a ground homography: {exc}") from None
+
+    @classmethod
+    def from_request(cls, request: GroundPoints, video_size: tuple[int, int]) -> GroundPlane:
+        pixels = np.array([[p.u, p.v] for p in request.points])
+        floor = np.array([[p.x, p.y] for p in request.points])
+        for name, pts in (("pixels", pixels), ("floor points", floor)):
+            if _collinear_triple(pts):
+                raise GroundError(f"three of the {name} lie on a line: spread them out")
+        return cls.fit(pixels, floor, request.video_size or video_size, "set")
+
+
+def _collinear_triple(pts: np.ndarray) -> bool:
+    """True when some three of the points are (nearly) on one line."""
+    n = len(pts)
+    scale = max(float(np.ptp(pts, axis=0).max()), 1e-12)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = pts[j] - pts[i]
+            rest = pts[j + 1 :] - pts[i]
+            cross = np.abs(d[0] * rest[:, 1] - d[1] * rest[:, 0]) / scale**2
+            if np.any(cross < 1e-4):
+                return True
+    return False
+
+
+def demo_ground(
+    rig_name: str, model: Any, video_size: tuple[int, int], ff_bottom_v: float
+) -> GroundPlane:
+    """The demo's ground plane from its virtual rig: floor points 0.3-2.5 m ahead and up to
+    1.5 m to the sides are projected into the DF fisheye by its lens and mount, carried onto
+    the canvas by the alignment ``model``, scaled to the video, and a homography is fitted to
+    those in the DF part (below ``ff_bottom_v``, video pixels). A warped fisheye is not exactly
+    a homography of the floor: ``rms_m`` says how far from one it is."""
+    from stitching.scenes import RIGS
+
+    rig = RIGS[rig_name]
+    cam = rig.df
+    xs, ys = np.meshgrid(np.linspace(0.3, 2.5, 23), np.linspace(-1.5, 1.5, 31))
+    floor = np.c_[xs.ravel(), ys.ravel()]
+    world = np.c_[floor, np.zeros(len(floor))]
+    dirs = (world - cam.mount.centre) @ cam.mount.rotation  # robot -> camera frame
+    pixels, seen = cam.lens.project(dirs)
+    iw, ih = model.image_size("df")
+    pixels = pixels * np.array([iw / cam.lens.width, ih / cam.lens.height])
+    canvas = np.full_like(pixels, np.nan)
+    canvas[seen] = model.map_points("df", pixels[seen])
+    cw, ch = model.canvas_size
+    video = canvas * np.array([video_size[0] / cw, video_size[1] / ch])
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(video).all(axis=1) & (video[:, 1] > ff_bottom_v)
+    if ok.sum() < 12:
+        raise GroundError(f"the demo rig {rig_name!r} shows too little floor in the DF view")
+    return GroundPlane.fit(video[ok], floor[ok], video_size, f"demo:{rig_name}")

@@ -1,0 +1,415 @@
+"""The control hub: one driver at a time, speed and acceleration limits, the deadman, the
+tap-to-go controller, and the state every page sees at 10 Hz.
+
+Nothing a client sends can raise out of :meth:`ControlHub.handle`: a malformed or refused
+message gets an ``error`` reply, and only a valid command from the client that holds control
+(with the token, when one is set) moves the robot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from ..settings import Settings
+from .drivers import Driver
+from .messages import Drive, Goto, Heartbeat, ProtocolError, Release, Stop, Take, parse
+from .view import VideoView
+
+log = logging.getLogger(__name__)
+
+CONTROL_HZ = 50.0
+STATE_HZ = 10.0
+#: Messages per second a client may send (bursts up to ``RATE_BURST``) before being refused.
+RATE_PER_S = 60.0
+RATE_BURST = 30.0
+GOAL_TOLERANCE_M = 0.03
+FACE_TOLERANCE_RAD = 0.02
+#: Beyond this heading error the robot turns on the spot before driving to a goal.
+TURN_FIRST_RAD = 0.35
+GAIN_LINEAR = 1.2  # 1/s
+GAIN_ANGULAR = 2.5  # 1/s
+
+
+def wrap(angle: float) -> float:
+    """``angle`` in (-pi, pi]."""
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+@dataclass
+class Goal:
+    """A tap-to-go target in the world frame: ``goto`` a floor point (x, y metres) or
+    ``face`` a heading (radians)."""
+
+    kind: Literal["goto", "face"]
+    x: float
+    y: float
+    heading: float
+    u: float
+    v: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "x": round(self.x, 4),
+            "y": round(self.y, 4),
+            "heading": round(self.heading, 4),
+            "u": round(self.u, 1),
+            "v": round(self.v, 1),
+        }
+
+
+@dataclass
+class Client:
+    id: str
+    token_ok: bool
+    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(maxsize=64))
+    allowance: float = RATE_BURST
+    rate_checked: float = field(default_factory=time.monotonic)
+    rate_warned: float = 0.0
+
+    def send(self, message: dict[str, Any]) -> None:
+        """Queue ``message``; a client too slow to take its messages loses the oldest."""
+        if self.queue.full():
+            with contextlib.suppress(asyncio.QueueEmpty):
+                self.queue.get_nowait()
+        self.queue.put_nowait(message)
+
+    def within_rate(self, now: float) -> bool:
+        self.allowance = min(RATE_BURST, self.allowance + (now - self.rate_checked) * RATE_PER_S)
+        self.rate_checked = now
+        if self.allowance < 1.0:
+            return False
+        self.allowance -= 1.0
+        return True
+
+
+def limit(value: float, bound: float) -> float:
+    return max(-bound, min(bound, value))
+
+
+def approach(current: float, target: float, step: float) -> float:
+    """``current`` moved toward ``target`` by at most ``step``."""
+    return current + limit(target - current, step)
+
+
+class ControlHub:
+    def __init__(self, settings: Settings, driver: Driver) -> None:
+        self.settings = settings
+        self.driver = driver
+        self.view: VideoView | None = None
+        self.clients: dict[str, Client] = {}
+        self.holder: str | None = None
+        self._ids = itertools.count(1)
+        self._last_heard = 0.0  # monotonic time of the holder's last drive/heartbeat
+        self._drive: tuple[float, float] = (0.0, 0.0)  # wanted by the holder (limited)
+        self.goal: Goal | None = None
+        self.goal_result: str | None = None
+        self._command = (0.0, 0.0)  # sent to the driver (acceleration limited)
+        self._tick = time.monotonic()
+        self._seq = 0
+        self._tasks: list[asyncio.Task] = []
+        token = settings.token
+        self._token = token.get_secret_value() if token is not None else None
+
+    # -- life
+    async def start(self) -> None:
+        if self._token is None:
+            log.warning(
+                "no TELESTITCH_TOKEN is set: anyone who can open the page can drive the robot"
+            )
+        await self.driver.start()
+        loop = asyncio.get_running_loop()
+        self._tasks = [loop.create_task(self._control_loop()), loop.create_task(self._state_loop())]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._halt()
+        await self.driver.stop()
+
+    # -- clients
+    @property
+    def token_required(self) -> bool:
+        return self._token is not None
+
+    def token_ok(self, token: str | None) -> bool:
+        if self._token is None:
+            return True
+        return token is not None and hmac.compare_digest(token.encode(), self._token.encode())
+
+    def connect(self, token: str | None) -> Client:
+        client = Client(f"c{next(self._ids)}", self.token_ok(token))
+        self.clients[client.id] = client
+        client.send(
+            {
+                "type": "hello",
+                "client": client.id,
+                "token_required": self.token_required,
+                "can_drive": client.token_ok,
+                "limits": {
+                    "max_linear": self.settings.max_linear,
+                    "max_angular": self.settings.max_angular,
+                },
+                "driver": self.driver.name,
+            }
+        )
+        client.send(self.state_for(client))
+        return client
+
+    def disconnect(self, client: Client) -> None:
+        self.clients.pop(client.id, None)
+        if self.holder == client.id:
+            log.info("control: %s left while driving; stopping", client.id)
+            self.holder = None
+            self._halt()
+
+    # -- messages
+    def handle(self, client: Client, raw: Any) -> None:
+        """One websocket message from ``client``: carried out, or an ``error`` reply."""
+        now = time.monotonic()
+        try:
+            if not client.within_rate(now):
+                if now - client.rate_warned > 1.0:
+                    client.rate_warned = now
+                    raise ProtocolError("rate", "too many messages: slow down")
+                return
+            if not isinstance(raw, str | bytes):
+                raise ProtocolError("malformed", "control messages are JSON text")
+            self._apply(client, parse(raw), now)
+        except ProtocolError as exc:
+            client.send(exc.reply())
+
+    def _apply(self, client: Client, msg: Any, now: float) -> None:
+        kind = msg.type
+        if isinstance(msg, Take):
+            return self._take(client, msg)
+        if isinstance(msg, Release):
+            if self.holder == client.id:
+                self.holder = None
+                self._halt()
+            return
+        if isinstance(msg, Stop):
+            # Anyone allowed to drive may stop the robot, holder or not.
+            if not client.token_ok:
+                raise ProtocolError("unauthorized", self._token_reason(), kind)
+            self._halt()
+            return
+        if self.holder != client.id:
+            raise ProtocolError("not_driver", self._not_driver_reason(client), kind)
+        self._last_heard = now
+        if isinstance(msg, Heartbeat):
+            return
+        if isinstance(msg, Drive):
+            self.goal = None
+            self._drive = (
+                limit(msg.linear, self.settings.max_linear),
+                limit(msg.angular, self.settings.max_angular),
+            )
+            self._step(now)  # at once: the first command must not wait for the next tick
+            return
+        if isinstance(msg, Goto):
+            self._goto(msg)
+            self._step(now)
+
+    def _token_reason(self) -> str:
+        return "driving needs the robot's token: open the page with ?token=... or enter it"
+
+    def _not_driver_reason(self, client: Client) -> str:
+        if self.holder is None:
+            return "take control first"
+        return "someone else is driving: you are view-only until they release control"
+
+    def _take(self, client: Client, msg: Take) -> None:
+        if not client.token_ok and self.token_ok(msg.token):
+            client.token_ok = True
+        if not client.token_ok:
+            reason = "wrong token" if msg.token else self._token_reason()
+            raise ProtocolError("unauthorized", reason, "take")
+        if self.holder not in (None, client.id):
+            raise ProtocolError("held", self._not_driver_reason(client), "take")
+        if self.holder != client.id:
+            self.holder = client.id
+            self._last_heard = time.monotonic()
+            self._drive = (0.0, 0.0)
+            log.info("control: %s drives", client.id)
+        self._broadcast()
+
+    def _goto(self, msg: Goto) -> None:
+        view = self.view
+        if view is None:
+            raise ProtocolError("no_ground", "the video is not ready yet", "goto")
+        if view.ground is None:
+            raise ProtocolError(
+                "no_ground",
+                "no ground plane is set: PUT /api/ground or run `telestitch ground`",
+                "goto",
+            )
+        w, h = view.size
+        if not (0 <= msg.u <= w and 0 <= msg.v <= h):
+            raise ProtocolError("malformed", f"({msg.u}, {msg.v}) is outside the {w}x{h} video")
+        x0, y0, h0 = self.driver.pose()
+        if view.in_ff(msg.u, msg.v):
+            bearing = view.bearing(msg.u)
+            if bearing is None:
+                raise ProtocolError("above_horizon", "cannot tell that direction", "goto")
+            self.goal = Goal("face", x0, y0, wrap(h0 + bearing), msg.u, msg.v)
+        else:
+            x, y = view.ground.to_floor(msg.u, msg.v, self.settings.max_goal_m)
+            c, s = math.cos(h0), math.sin(h0)
+            wx, wy = x0 + c * x - s * y, y0 + s * x + c * y
+            self.goal = Goal("goto", wx, wy, math.atan2(wy - y0, wx - x0), msg.u, msg.v)
+        self.goal_result = None
+        self._drive = (0.0, 0.0)
+
+    # -- motion
+    def _halt(self) -> None:
+        """Zero speed at once (no deceleration ramp) and forget any goal."""
+        self.goal = None
+        self._drive = (0.0, 0.0)
+        self._command = (0.0, 0.0)
+        self.driver.command(0.0, 0.0)
+
+    def _wanted(self, now: float) -> tuple[float, float]:
+        if self.goal is not None:
+            return self._toward_goal(self.goal)
+        return self._drive
+
+    def _toward_goal(self, goal: Goal) -> tuple[float, float]:
+        s = self.settings
+        x, y, heading = self.driver.pose()
+        if goal.kind == "goto":
+            dx, dy = goal.x - x, goal.y - y
+            distance = math.hypot(dx, dy)
+            if distance < GOAL_TOLERANCE_M:
+                return self._reached()
+            error = wrap(math.atan2(dy, dx) - heading)
+            angular = self._turn(error)
+            if abs(error) > TURN_FIRST_RAD:
+                return 0.0, angular
+            # Slow enough to stop at the goal: v <= sqrt(2 a d).
+            linear = min(
+                s.max_linear, GAIN_LINEAR * distance, math.sqrt(2 * s.max_linear_accel * distance)
+            )
+            return linear * math.cos(error), angular
+        error = wrap(goal.heading - heading)
+        if abs(error) < FACE_TOLERANCE_RAD:
+            return self._reached()
+        return 0.0, self._turn(error)
+
+    def _turn(self, error: float) -> float:
+        s = self.settings
+        rate = min(
+            s.max_angular,
+            GAIN_ANGULAR * abs(error),
+            math.sqrt(2 * s.max_angular_accel * abs(error)),
+        )
+        return math.copysign(rate, error)
+
+    def _reached(self) -> tuple[float, float]:
+        self.goal = None
+        self.goal_result = "reached"
+        return 0.0, 0.0
+
+    def _step(self, now: float) -> None:
+        dt = max(0.0, min(now - self._tick, 0.1))
+        self._tick = now
+        s = self.settings
+        if self.holder is not None and now - self._last_heard > s.deadman_s:
+            if self._command != (0.0, 0.0) or self.goal is not None or self._drive != (0, 0):
+                log.info(
+                    "control: no word from %s for %.0f ms: stopping",
+                    self.holder,
+                    (now - self._last_heard) * 1000,
+                )
+                self._halt()
+            return
+        linear, angular = self._wanted(now)
+        cmd = (
+            approach(self._command[0], linear, s.max_linear_accel * dt),
+            approach(self._command[1], angular, s.max_angular_accel * dt),
+        )
+        if cmd != self._command or cmd != self.driver.speeds:
+            self._command = cmd
+            self.driver.command(*cmd)
+
+    async def _control_loop(self) -> None:
+        period = 1.0 / CONTROL_HZ
+        while True:
+            await asyncio.sleep(period)
+            try:
+                self._step(time.monotonic())
+            except Exception:  # a bug here must not leave the robot driving
+                log.exception("control step failed; stopping the robot")
+                self._halt()
+
+    # -- state
+    def _path(self) -> list[list[float]]:
+        goal, view = self.goal, self.view
+        if goal is None or goal.kind != "goto" or view is None or view.ground is None:
+            return []
+        x, y, h = self.driver.pose()
+        c, s = math.cos(h), math.sin(h)
+        t = np.linspace(0.0, 1.0, 16)[:, None]
+        world = np.array([x, y]) + t * np.array([goal.x - x, goal.y - y])
+        rel = world - np.array([x, y])
+        robot = np.c_[c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]]
+        pixels = view.ground.to_pixels(robot)
+        return np.round(pixels[np.isfinite(pixels).all(axis=1)], 1).tolist()
+
+    def state_for(self, client: Client | None) -> dict[str, Any]:
+        robot = self.driver.status()
+        return {
+            "type": "state",
+            "seq": self._seq,
+            "you": None if client is None else client.id,
+            "holder": self.holder,
+            "driving": client is not None and self.holder == client.id,
+            "can_drive": client is not None and client.token_ok,
+            "viewers": len(self.clients),
+            "pose": robot["pose"],
+            "speeds": robot["speeds"],
+            "goal": None if self.goal is None else self.goal.as_dict(),
+            "goal_result": self.goal_result,
+            "path": self._path(),
+            "video": None if self.view is None else self.view.as_dict(),
+        }
+
+    def _broadcast(self) -> None:
+        self._seq += 1
+        for client in list(self.clients.values()):
+            client.send(self.state_for(client))
+
+    async def _state_loop(self) -> None:
+        while True:
+            await asyncio.sleep(1.0 / STATE_HZ)
+            try:
+                self._broadcast()
+            except Exception:
+                log.exception("control state broadcast failed")
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "holder": self.holder,
+            "viewers": len(self.clients),
+            "token_required": self.token_required,
+        }
+
+    def robot_status(self) -> dict[str, Any]:
+        return {
+            **self.driver.status(),
+            "goal": None if self.goal is None else self.goal.as_dict(),
+            "goal_result": self.goal_result,
+        }

@@ -1,0 +1,110 @@
+"""Teleoperation in the service: the robot driver chosen in settings, the control hub, and
+the video view (size, FF part, ground plane) kept in step with the alignment model."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from ..settings import Settings
+from .drivers import Driver, SimDriver
+from .ground import GroundError, GroundPlane, demo_ground
+from .hub import ControlHub
+from .rosbridge import RosbridgeDriver
+from .view import VideoView
+
+log = logging.getLogger(__name__)
+
+VIEW_POLL_S = 0.5
+
+
+def make_driver(settings: Settings) -> Driver:
+    if settings.driver == "rosbridge":
+        return RosbridgeDriver(settings.rosbridge_url, settings.rosbridge_topic)
+    return SimDriver()
+
+
+class Teleop:
+    """``model_info()`` gives the alignment model in use (``{"id", "path"}`` or None);
+    ``demo_rig`` names the demo rig when the cameras are the demo (its ground plane follows
+    from the virtual rig)."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        model_info: Callable[[], dict[str, Any] | None],
+        demo_rig: str | None,
+    ) -> None:
+        self.settings = settings
+        self.driver = make_driver(settings)
+        self.hub = ControlHub(settings, self.driver)
+        self.model_info = model_info
+        self.demo_rig = demo_rig
+        self.ground_error: str | None = None
+        self._model: Any = None
+        self._task: asyncio.Task | None = None
+
+    @property
+    def output_max(self) -> tuple[int, int]:
+        return self.settings.output_max_width, self.settings.output_max_height
+
+    async def start(self) -> None:
+        await self.hub.start()
+        self._task = asyncio.get_running_loop().create_task(self._follow_model())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        await self.hub.stop()
+
+    async def _follow_model(self) -> None:
+        seen: str | None = None
+        while True:
+            info = self.model_info()
+            if info is not None and info.get("id") != seen:
+                seen = info.get("id")
+                try:
+                    await asyncio.to_thread(self._load_view, info)
+                except Exception as exc:  # the stream goes on; tap-to-go says why it cannot
+                    log.warning("control: cannot use the model %s for the view: %s", seen, exc)
+            await asyncio.sleep(VIEW_POLL_S)
+
+    def _load_view(self, info: dict[str, Any]) -> None:
+        import stitching
+
+        self._model = stitching.AlignmentModel.load(info["path"])
+        self._set_view(self._ground_for(self._model, str(info["id"])), str(info["id"]))
+
+    def _set_view(self, ground: GroundPlane | None, model_id: str) -> None:
+        self.hub.view = VideoView.from_model(self._model, self.output_max, ground, model_id)
+
+    def _ground_for(self, model: Any, model_id: str) -> GroundPlane | None:
+        self.ground_error = None
+        try:
+            saved = GroundPlane.load(self.settings.state_dir)
+        except GroundError as exc:
+            self.ground_error = str(exc)
+            saved = None
+        if saved is not None:
+            return saved
+        if self.demo_rig is not None:
+            view = VideoView.from_model(model, self.output_max, None, model_id)
+            return demo_ground(self.demo_rig, model, view.size, view.ff_bottom)
+        return None
+
+    def set_ground(self, plane: GroundPlane) -> None:
+        """A ground plane set by the owner: saved, and used from now on."""
+        plane.save(self.settings.state_dir)
+        self.ground_error = None
+        view = self.hub.view
+        if view is not None:
+            self._set_view(plane, view.model_id or "")
+
+    @property
+    def video_size(self) -> tuple[int, int] | None:
+        return None if self.hub.view is None else self.hub.view.size
