@@ -11,6 +11,7 @@ from stitching.bench import stitch as bench_stitch
 
 from . import bench as bench_serve
 from . import serve as serve_command
+from .control import command as ground_command
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_stitch.add_command(bench)
     bench_serve.add_command(bench)
     serve_command.add_command(sub)
+    ground_command.add_command(sub)
     return parser
 
 
