@@ -1,4 +1,5 @@
-"""``telestitch serve [--config FILE] [--host HOST] [--port PORT]``: run the live service."""
+"""``telestitch serve [--config FILE] [--host HOST] [--port PORT] [--check]``: run the live
+service, or with ``--check`` only validate the settings and open each camera once."""
 
 from __future__ import annotations
 
@@ -21,6 +22,12 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="TOML or JSON settings file")
     p.add_argument("--host", help="address to listen on (default 0.0.0.0)")
     p.add_argument("--port", type=int, help="HTTP port (default 8080)")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="validate the settings (exit 2 naming a wrong one), open each camera once and "
+        "print what was found (exit 1 on a problem), then exit without serving",
+    )
     p.set_defaults(func=run)
     return p
 
@@ -44,6 +51,10 @@ def run(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         print(f"telestitch serve: {exc}", file=sys.stderr)
         return 2
+    if args.check:
+        from .check import run_check
+
+        return run_check(settings, config_file=args.config)
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
