@@ -1,0 +1,309 @@
+"""The control hub without a server: one driver at a time, the token, limits, acceleration,
+the deadman, STOP, tap-to-go with a ground plane, and hostile input (hypothesis) that must
+never crash the hub nor move the robot."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
+
+from server.control.drivers import SimDriver, integrate
+from server.control.ground import GroundPlane
+from server.control.hub import ControlHub
+from server.control.view import VideoView
+from server.settings import load_settings
+
+
+def make_hub(**overrides) -> ControlHub:
+    return ControlHub(load_settings(**overrides), SimDriver())
+
+
+def drain(client) -> list[dict]:
+    out = []
+    while not client.queue.empty():
+        out.append(client.queue.get_nowait())
+    return out
+
+
+def errors(client) -> list[dict]:
+    return [m for m in drain(client) if m["type"] == "error"]
+
+
+def send(hub, client, **message) -> None:
+    hub.handle(client, json.dumps(message))
+
+
+#: Video 600x700: the FF image above y = 300, the floor below; pixel (u, v) shows the floor
+#: point x = (700 - v) / 100 m ahead, y = (300 - u) / 100 m to the left (so v = 700 is under
+#: the robot and the horizon is far above the video).
+GROUND = GroundPlane.fit(
+    np.array([[300, 600], [100, 600], [300, 400], [500, 400]], float),
+    np.array([[1.0, 0.0], [1.0, 2.0], [3.0, 0.0], [3.0, -2.0]]),
+    (600, 700),
+    "test",
+)
+FF = np.array([[0, 0], [599, 0], [599, 300], [0, 300]], float)
+
+
+def with_view(hub: ControlHub, ground=GROUND) -> ControlHub:
+    hub.view = VideoView((600, 700), FF, ground)
+    return hub
+
+
+def test_integrate_is_exact_on_a_circle():
+    # A quarter turn at 1 rad/s and 1 m/s: a quarter circle of radius 1 m.
+    x, y, h = integrate((0.0, 0.0, 0.0), 1.0, 1.0, math.pi / 2)
+    assert (x, y, h) == pytest.approx((1.0, 1.0, math.pi / 2))
+    assert integrate((1.0, 2.0, math.pi), 0.5, 0.0, 2.0) == pytest.approx((0.0, 2.0, math.pi))
+
+
+def test_one_driver_at_a_time_and_release():
+    hub = make_hub()
+    a, b = hub.connect(None), hub.connect(None)
+    send(hub, a, type="take")
+    send(hub, b, type="take")
+    assert hub.holder == a.id
+    assert [e["error"] for e in errors(b)] == ["held"]
+    send(hub, b, type="drive", linear=0.3, angular=0.0)
+    assert [e["error"] for e in errors(b)] == ["not_driver"]
+    assert hub.driver.speeds == (0.0, 0.0)
+    send(hub, a, type="release")
+    assert hub.holder is None
+    send(hub, b, type="take")
+    assert hub.holder == b.id and not errors(b)
+
+
+def test_driving_needs_the_token_when_one_is_set():
+    hub = make_hub(token="s3cret")
+    anon, wrong, right = hub.connect(None), hub.connect("nope"), hub.connect("s3cret")
+    send(hub, anon, type="take")
+    (e,) = errors(anon)
+    assert e["error"] == "unauthorized" and "token" in e["message"]
+    send(hub, wrong, type="take", token="guess")
+    assert errors(wrong)[0]["message"] == "wrong token"
+    send(hub, anon, type="stop")
+    assert errors(anon)[0]["error"] == "unauthorized"
+    assert hub.holder is None
+    send(hub, right, type="take")
+    assert hub.holder == right.id
+    send(hub, anon, type="take", token="s3cret")  # the token may come in the message
+    assert errors(anon)[0]["error"] == "held"
+
+
+def test_drive_is_limited_in_speed_and_acceleration_and_reaches_the_driver_at_once():
+    hub = make_hub(max_linear=0.5, max_angular=1.0, max_linear_accel=1.0)
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    hub._tick = time.monotonic() - 0.05
+    send(hub, c, type="drive", linear=3.0, angular=-9.0)
+    assert hub._drive == (0.5, -1.0)
+    first = hub.driver.speeds
+    # Applied at once, not at the next tick, and within one step of the acceleration limit.
+    assert 0 < first[0] <= 1.0 * 0.1 + 1e-9 and first[1] < 0
+    for _ in range(40):
+        time.sleep(0.02)
+        send(hub, c, type="drive", linear=3.0, angular=-9.0)
+    assert hub.driver.speeds == pytest.approx((0.5, -1.0))
+
+
+def test_deadman_and_closed_socket_stop_the_robot():
+    hub = make_hub(deadman_s=0.3)
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    send(hub, c, type="drive", linear=0.2, angular=0.0)
+    for _ in range(5):  # heartbeats keep it alive
+        time.sleep(0.1)
+        send(hub, c, type="heartbeat")
+        hub._step(time.monotonic())
+    assert hub.driver.speeds != (0.0, 0.0)
+    time.sleep(0.35)
+    hub._step(time.monotonic())
+    assert hub.driver.speeds == (0.0, 0.0)
+    send(hub, c, type="drive", linear=0.2, angular=0.0)
+    assert hub.driver.speeds != (0.0, 0.0)
+    hub.disconnect(c)
+    assert hub.driver.speeds == (0.0, 0.0) and hub.holder is None
+
+
+def test_stop_halts_at_once_and_cancels_the_goal():
+    hub = with_view(make_hub())
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    send(hub, c, type="goto", u=300, v=500)
+    assert hub.goal is not None
+    for _ in range(10):
+        time.sleep(0.02)
+        hub._step(time.monotonic())
+    assert hub.driver.speeds != (0.0, 0.0)
+    send(hub, c, type="stop")
+    assert hub.driver.speeds == (0.0, 0.0) and hub.goal is None
+
+
+def run_to_goal(hub, client, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while hub.goal is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+        send(hub, client, type="heartbeat")
+        hub._step(time.monotonic())
+
+
+@pytest.mark.parametrize("tap", [(300, 500), (150, 550), (520, 620)])
+def test_tap_to_go_reaches_the_floor_point(tap):
+    hub = with_view(make_hub(max_linear=1.0, max_angular=2.0))
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    hub.driver._pose = (1.0, -0.5, 0.4)  # start away from the origin, turned
+    send(hub, c, type="goto", u=tap[0], v=tap[1])
+    x, y = GROUND.floor_points(np.array([tap], float))[0]
+    c0, s0 = math.cos(0.4), math.sin(0.4)
+    want = (1.0 + c0 * x - s0 * y, -0.5 + s0 * x + c0 * y)
+    path = hub.state_for(c)["path"]
+    assert len(path) >= 2 and path[-1] == pytest.approx(list(tap), abs=1.0)
+    run_to_goal(hub, c, 12)
+    px, py, _ = hub.driver.pose()
+    assert hub.goal_result == "reached"
+    assert math.hypot(px - want[0], py - want[1]) < 0.05
+
+
+def test_tap_in_the_ff_part_turns_to_face_it():
+    hub = with_view(make_hub())
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    send(hub, c, type="goto", u=100, v=150)  # left of centre in the FF image
+    assert hub.goal.kind == "face"
+    want = math.atan2(*GROUND.floor_points(np.array([[100, 302.0]]))[0][::-1])
+    assert want > 0.3
+    run_to_goal(hub, c, 6)
+    x, y, h = hub.driver.pose()
+    assert abs(h - want) < 0.03 and math.hypot(x, y) < 1e-6
+
+
+def test_taps_above_the_horizon_too_far_or_without_ground_are_refused():
+    # This ground plane has its horizon at v = 350 (inside the DF part of the video).
+    near = GroundPlane.fit(
+        np.array([[300, 700], [100, 700], [300, 400], [500, 400]], float),
+        np.array([[0.5, 0.0], [0.5, 0.2], [3.0, 0.0], [3.0, -2.5]]),
+        (600, 700),
+        "test",
+    )
+    horizon_v = -near.homography[2, 2] / near.homography[2, 1]
+    assert 300 < horizon_v < 400
+    hub = with_view(make_hub(max_goal_m=5.0), near)
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    for v, code in ((horizon_v - 5, "above_horizon"), (horizon_v + 1, "too_far")):
+        send(hub, c, type="goto", u=300, v=v)
+        (e,) = errors(c)
+        assert e["error"] == code and hub.goal is None
+    with_view(hub, None)
+    send(hub, c, type="goto", u=300, v=600)
+    assert errors(c)[0]["error"] == "no_ground"
+    assert hub.driver.pose() == (0.0, 0.0, 0.0)
+
+
+def test_state_says_who_drives():
+    hub = make_hub()
+    a, b = hub.connect(None), hub.connect(None)
+    hello = drain(a)[0]
+    assert hello["type"] == "hello" and hello["limits"]["max_linear"] == 0.5
+    send(hub, a, type="take")
+    hub._broadcast()
+    sa, sb = drain(a)[-1], drain(b)[-1]
+    assert sa["driving"] and sa["holder"] == a.id and sa["viewers"] == 2
+    assert not sb["driving"] and sb["holder"] == a.id
+
+
+# -- hostile input
+NUMBERS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(min_value=-(10**30), max_value=10**30),
+    st.booleans(),
+    st.none(),
+    st.text(max_size=5),
+)
+JSON = st.recursive(
+    st.none() | st.booleans() | NUMBERS | st.text(max_size=20),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+TYPES = st.sampled_from(["drive", "goto", "stop", "take", "release", "heartbeat", "DRIVE", "", 3])
+
+
+@st.composite
+def hostile(draw):
+    """Wrong types, missing and extra fields, non-finite and huge numbers, non-objects,
+    broken JSON, binary, oversized messages."""
+    kind = draw(st.integers(0, 5))
+    if kind == 0:
+        return draw(st.binary(max_size=64))
+    if kind == 1:
+        return draw(st.text(max_size=64))
+    if kind == 2:
+        return json.dumps(draw(JSON))
+    if kind == 3:
+        return "[" * draw(st.integers(1, 3000)) + "]" * draw(st.integers(0, 3000))
+    msg = {"type": draw(TYPES)}
+    for key in draw(st.lists(st.sampled_from(["linear", "angular", "u", "v", "token", "x"]))):
+        msg[key] = draw(JSON)
+    text = json.dumps(msg, allow_nan=True)
+    return text if kind == 4 else text + " " * draw(st.integers(4000, 9000))
+
+
+def is_harmless(raw) -> bool:
+    """Messages that validly drive the robot are not hostile: skip them."""
+    try:
+        from server.control.messages import Drive, Goto, parse
+
+        msg = parse(raw)
+    except Exception:
+        return True
+    return not isinstance(msg, Drive | Goto)
+
+
+@hsettings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(messages=st.lists(hostile(), min_size=1, max_size=20))
+def test_hostile_messages_never_crash_the_hub_nor_move_the_robot(messages):
+    hub = with_view(make_hub())
+    driver = hub.connect(None)
+    viewer = hub.connect(None)
+    send(hub, driver, type="take")
+    drain(driver)
+    for raw in messages:
+        if not is_harmless(raw):
+            continue
+        for client in (driver, viewer):
+            hub.handle(client, raw)
+        hub._step(time.monotonic())
+    assert hub.driver.speeds == (0.0, 0.0)
+    assert hub.driver.pose() == (0.0, 0.0, 0.0)
+    assert hub.goal is None
+    for message in drain(driver) + drain(viewer):
+        json.dumps(message)  # every reply is JSON
+        if message["type"] == "error":
+            assert message["message"]
+
+
+@hsettings(max_examples=200, deadline=None)
+@given(
+    linear=st.floats(allow_nan=False, allow_infinity=False, width=32),
+    angular=st.floats(allow_nan=False, allow_infinity=False, width=32),
+)
+def test_a_viewer_never_moves_the_robot_and_the_driver_stays_within_limits(linear, angular):
+    hub = make_hub()
+    holder, viewer = hub.connect(None), hub.connect(None)
+    send(hub, holder, type="take")
+    send(hub, viewer, type="drive", linear=linear, angular=angular)
+    send(hub, viewer, type="goto", u=10, v=10)
+    assert hub.driver.speeds == (0.0, 0.0)
+    send(hub, holder, type="drive", linear=linear, angular=angular)
+    v, w = hub._drive
+    assert abs(v) <= hub.settings.max_linear and abs(w) <= hub.settings.max_angular

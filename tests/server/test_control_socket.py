@@ -1,0 +1,154 @@
+"""The control websocket and the ground plane on a real server process: the Origin check, a
+malformed message answered with an error on a connection that stays open, the token for
+watching, and setting the ground plane over REST and from the CLI."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+
+import pytest
+import websockets
+
+from .harness import ROOT, ServerProcess, wait_for
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, carpark_videos):
+    d = tmp_path_factory.mktemp("control")
+    s = ServerProcess(
+        d / "state",
+        d / "server.log",
+        ff=f"file:{carpark_videos['ff']}",
+        df=f"file:{carpark_videos['df']}",
+        token="tok-123",
+    ).start()
+    try:
+        s.wait_healthy()
+        wait_for(lambda: s.status()["model"], 120, "the initial alignment", interval=0.25)
+        yield s
+    finally:
+        s.stop()
+        print(s.log_tail(30))
+
+
+def ws_url(server, query: str = "") -> str:
+    return server.url.replace("http", "ws") + "/ws/control" + query
+
+
+async def next_of(ws, kind: str) -> dict:
+    while True:
+        msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
+        if msg["type"] == kind:
+            return msg
+
+
+def test_a_foreign_origin_is_refused_and_the_own_origin_let_in(server):
+    async def scenario() -> None:
+        with pytest.raises(websockets.InvalidStatus) as refused:
+            async with websockets.connect(ws_url(server), origin="http://evil.example"):
+                pass
+        assert refused.value.response.status_code == 403
+        async with websockets.connect(ws_url(server), origin=server.url) as ws:
+            hello = await next_of(ws, "hello")
+            assert hello["token_required"] and not hello["can_drive"]
+
+    asyncio.run(scenario())
+
+
+def test_malformed_messages_get_errors_and_the_connection_stays(server):
+    async def scenario() -> None:
+        async with websockets.connect(ws_url(server, "?token=tok-123")) as ws:
+            await next_of(ws, "hello")
+            for bad, code in (
+                ("{not json", "malformed"),
+                (json.dumps({"type": "drive", "linear": "fast", "angular": 0}), "malformed"),
+                (json.dumps({"type": "fly"}), "malformed"),
+                (b"\x00\x01", "malformed"),
+                (json.dumps({"type": "drive", "linear": 0.1, "angular": 0}), "not_driver"),
+            ):
+                await ws.send(bad)
+                error = await next_of(ws, "error")
+                assert error["error"] == code and error["message"]
+            await ws.send(json.dumps({"type": "take"}))
+            state = await next_of(ws, "state")
+            while not (state["driving"] and state["video"]):  # the view follows the model
+                state = await next_of(ws, "state")
+            await ws.send(json.dumps({"type": "goto", "u": 10, "v": 10}))
+            error = await next_of(ws, "error")
+            assert error["error"] == "no_ground" and "PUT /api/ground" in error["message"]
+        st = server.status()
+        assert st["robot"]["speeds"] == {"linear": 0.0, "angular": 0.0}
+        assert st["robot"]["pose"] == {"x": 0.0, "y": 0.0, "heading": 0.0}
+
+    asyncio.run(scenario())
+
+
+def test_without_the_token_driving_is_refused_with_the_reason(server):
+    async def scenario() -> None:
+        async with websockets.connect(ws_url(server)) as ws:
+            await next_of(ws, "hello")
+            await ws.send(json.dumps({"type": "take"}))
+            error = await next_of(ws, "error")
+            assert error["error"] == "unauthorized" and "token" in error["message"]
+            await ws.send(json.dumps({"type": "take", "token": "wrong"}))
+            assert (await next_of(ws, "error"))["message"] == "wrong token"
+        assert server.status()["control"]["holder"] is None
+
+    asyncio.run(scenario())
+
+
+def test_the_ground_plane_is_set_over_rest_and_from_the_cli(server):
+    r = server.client.get("/api/ground")
+    assert r.status_code == 404 and "PUT /api/ground" in r.json()["detail"]
+    size = server.status()["output"]["size"]
+    points = [
+        {"u": 100, "v": size[1] - 200, "x": 2.0, "y": 1.0},
+        {"u": size[0] - 100, "v": size[1] - 200, "x": 2.0, "y": -1.0},
+        {"u": 50, "v": size[1] - 10, "x": 0.6, "y": 0.5},
+        {"u": size[0] - 50, "v": size[1] - 10, "x": 0.6, "y": -0.5},
+    ]
+    line = [{"u": 10 * i, "v": 10 * i, "x": i, "y": i + 1} for i in range(1, 5)]
+    r = server.client.put("/api/ground", json={"points": line})
+    assert r.status_code == 400 and "on a line" in r.json()["detail"]
+    r = server.client.put("/api/ground", json={"points": points})
+    assert r.status_code == 200 and r.json()["rms_m"] < 1e-3
+    got = server.client.get("/api/ground").json()
+    assert got["video_size"] == size and got["source"] == "set"
+    assert (server.state_dir / "ground.json").is_file()
+
+    args = [f"--point={p['u']},{p['v']},{p['x'] * 2},{p['y'] * 2}" for p in points]
+    cli = [sys.executable, "-m", "server.cli", "ground", "--url", server.url, *args]
+    done = subprocess.run(cli, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    h = server.client.get("/api/ground").json()["homography"]
+    assert h != got["homography"]
+    bad = subprocess.run(cli[:-1], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "at least 4" in bad.stderr
+
+
+def test_watching_can_require_the_token(tmp_path, carpark_videos):
+    s = ServerProcess(
+        tmp_path / "state",
+        tmp_path / "server.log",
+        ff=f"file:{carpark_videos['ff']}",
+        df=f"file:{carpark_videos['df']}",
+        token="tok-123",
+        view_requires_token="true",
+    ).start()
+    try:
+        s.wait_healthy()
+
+        async def scenario() -> None:
+            async with websockets.connect(ws_url(s)) as ws:
+                with pytest.raises(websockets.ConnectionClosed) as closed:
+                    await ws.recv()
+                assert closed.value.rcvd.code == 4401
+            async with websockets.connect(ws_url(s, "?token=tok-123")) as ws:
+                assert (await next_of(ws, "hello"))["can_drive"]
+
+        asyncio.run(scenario())
+    finally:
+        s.stop()

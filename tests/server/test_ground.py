@@ -1,0 +1,74 @@
+"""The ground plane: fitting, the horizon, saving, refusing bad points, and the demo's plane
+against the virtual rig's true floor."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import stitching
+from server.compose import fit_size
+from server.control.ground import GroundError, GroundPlane, GroundPoints, demo_ground
+from server.control.view import VideoView
+from stitching.scenes import RIGS, Pose, Renderer
+
+PIXELS = np.array([[100, 500], [500, 500], [50, 700], [550, 700]], float)
+FLOOR = np.array([[2.0, 1.0], [2.0, -1.0], [0.6, 0.5], [0.6, -0.5]])
+
+
+def test_four_points_fit_exactly_and_round_trip(tmp_path):
+    plane = GroundPlane.fit(PIXELS, FLOOR, (600, 720), "set")
+    assert plane.rms_m < 1e-6
+    assert plane.floor_points(PIXELS) == pytest.approx(FLOOR, abs=1e-6)
+    assert plane.to_pixels(FLOOR) == pytest.approx(PIXELS, abs=1e-3)
+    plane.save(tmp_path)
+    back = GroundPlane.load(tmp_path)
+    assert np.array_equal(back.homography, plane.homography) and back.video_size == (600, 720)
+
+
+def test_beyond_the_horizon_is_nan_both_ways():
+    plane = GroundPlane.fit(PIXELS, FLOOR, (600, 720), "set")
+    h3 = plane.homography[2]
+    horizon_v = -(h3[0] * 300 + h3[2]) / h3[1]
+    above = plane.floor_points(np.array([[300, horizon_v - 1], [300, horizon_v - 200]]))
+    assert np.isnan(above).all()
+    assert np.isfinite(plane.floor_points(np.array([[300, horizon_v + 5]]))).all()
+    assert np.isnan(plane.to_pixels(np.array([[-50.0, 0.0]]))).all()  # behind: not in view
+
+
+def test_bad_points_are_refused_with_a_reason(tmp_path):
+    line = [{"u": 100 * i, "v": 100 * i, "x": i, "y": 2 * i} for i in range(1, 5)]
+    with pytest.raises(GroundError, match="on a line"):
+        GroundPlane.from_request(GroundPoints(points=line), (600, 720))
+    with pytest.raises(ValueError):
+        GroundPoints(points=line[:3])
+    (tmp_path / "ground.json").write_text(json.dumps({"homography": [[1, 2]]}))
+    with pytest.raises(GroundError, match="not a ground homography"):
+        GroundPlane.load(tmp_path)
+    assert GroundPlane.load(tmp_path / "none") is None
+
+
+@pytest.mark.parametrize("rig", ["pano_level", "room_a"])
+def test_demo_ground_matches_the_rigs_floor(rig):
+    """Floor points ahead of the robot as the stitched video shows them (DF lens -> model ->
+    video) against the demo homography: p90 error within 15 cm over 0.4-2.2 m ahead."""
+    renderer = Renderer(RIGS[rig])
+    model = stitching.align(*renderer.render(Pose()))
+    size = fit_size(model.canvas_size, (1280, 720))
+    view = VideoView.from_model(model, (1280, 720), None, "m")
+    plane = demo_ground(rig, model, size, view.ff_bottom)
+    assert plane.source == f"demo:{rig}"
+
+    cam = RIGS[rig].df
+    rng = np.random.default_rng(1)
+    floor = np.c_[rng.uniform(0.4, 2.2, 300), rng.uniform(-1.0, 1.0, 300)]
+    dirs = (np.c_[floor, np.zeros(len(floor))] - cam.mount.centre) @ cam.mount.rotation
+    pix, seen = cam.lens.project(dirs)
+    canvas = model.map_points("df", pix[seen])
+    video = canvas * np.array(size) / np.array(model.canvas_size)
+    ok = np.isfinite(video).all(axis=1) & (video[:, 1] > view.ff_bottom)
+    assert ok.sum() > 20
+    err = np.linalg.norm(plane.floor_points(video[ok]) - floor[seen][ok], axis=1)
+    assert np.percentile(err, 90) < 0.15, np.percentile(err, [50, 90, 100])
