@@ -18,23 +18,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
-from urllib.parse import urlsplit, urlunsplit
 
-from .settings import CameraSpec, Settings
+from .settings import CameraSpec, Settings, shown_uri
 
 #: Extra seconds allowed past a camera's own open and read timeouts before it is given up.
 GRACE_S = 5.0
 #: The demo renderer's process imports the scene and loads its textures first.
 DEMO_TIMEOUT_S = 150.0
-
-
-def shown_uri(uri: str) -> str:
-    """``uri`` with the password of an RTSP URL hidden."""
-    parts = urlsplit(uri)
-    if not parts.scheme.startswith("rtsp") or parts.password is None:
-        return uri
-    user, host = parts.netloc.rsplit("@", 1)
-    return urlunsplit(parts._replace(netloc=f"{user.split(':', 1)[0]}:***@{host}"))
 
 
 @dataclass
@@ -96,11 +86,10 @@ def probe_pyav(name: str, spec: CameraSpec, settings: Settings) -> CameraCheck:
 def probe_demo(names: list[str], rig: str, settings: Settings) -> list[CameraCheck]:
     """Render one FF/DF pair of the demo rig (as the demo source does) for ``names``."""
     from .demo import DemoRenderer
-    from .sources import ScriptedPath
 
     renderer = DemoRenderer(rig, tuple(settings.demo_size))
     try:
-        ff, df = renderer.render(ScriptedPath().at(0.0))
+        ff, df = renderer.render((0.0, 0.0, 0.0))
     finally:
         renderer.close()
     views = {"ff": ff, "df": df}

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         app, host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False
     )
     server = uvicorn.Server(config)
-    cams = f"FF {settings.ff}, DF {settings.df}"
+    cams = f"FF {settings.cameras['ff'].shown}, DF {settings.cameras['df'].shown}"
     print(f"telestitch: {cams}; open {' or '.join(urls(settings))}", flush=True)
     try:
         server.run()

@@ -104,7 +104,8 @@ class Service:
         self.webrtc.start()
         await self.alignment.start()
         await self.teleop.start()
-        log.info("telestitch: cameras ff=%s df=%s", self.settings.ff, self.settings.df)
+        cams = self.settings.cameras
+        log.info("telestitch: cameras ff=%s df=%s", cams["ff"].shown, cams["df"].shown)
 
     async def stop(self) -> None:
         await self.teleop.stop()

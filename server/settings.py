@@ -15,7 +15,7 @@ from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
-from urllib.parse import urlsplit
+from urllib.parse import urlsplit, urlunsplit
 
 from pydantic import (
     BaseModel,
@@ -49,6 +49,24 @@ class CameraSpec:
         if self.kind == "rtsp":
             return self.target
         return f"{self.kind}:{self.target}" if self.target else self.kind
+
+    @property
+    def shown(self) -> str:
+        """The URI as status, logs and messages show it: an RTSP password hidden."""
+        return shown_uri(self.uri)
+
+    def hide(self, text: str) -> str:
+        """``text`` (an error that may quote the URI, as FFmpeg's do) with the password hidden."""
+        return text.replace(self.uri, self.shown)
+
+
+def shown_uri(uri: str) -> str:
+    """``uri`` with the password of an RTSP URL hidden."""
+    parts = urlsplit(uri)
+    if not parts.scheme.startswith("rtsp") or parts.password is None:
+        return uri
+    user, host = parts.netloc.rsplit("@", 1)
+    return urlunsplit(parts._replace(netloc=f"{user.split(':', 1)[0]}:***@{host}"))
 
 
 def parse_camera_uri(uri: str) -> CameraSpec:
@@ -256,7 +274,9 @@ class Settings(BaseSettings):
     web_dir: Path | None = Field(
         None, description="Static files to serve (default: the web/ pages)"
     )
-    log_level: Literal["debug", "info", "warning", "error"] = Field("info")
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        "info", description="Log level of the service"
+    )
 
     @field_validator("ff", "df")
     @classmethod

@@ -133,10 +133,11 @@ class CameraFeed:
             self.bus.notify()
 
     def set_state(self, state: CameraState, error: str | None = None) -> None:
+        if error is not None:  # FFmpeg's reasons quote the URL, password and all
+            error = self.spec.hide(error)
         if state is not self.state:
-            log.info(
-                "camera %s (%s): %s%s", self.name, self.spec.uri, state, f": {error}" * bool(error)
-            )
+            shown = f": {error}" if error else ""
+            log.info("camera %s (%s): %s%s", self.name, self.spec.shown, state, shown)
             self.state_since = time.monotonic()
         if state is CameraState.RECONNECTING and self.state is CameraState.LIVE:
             self.reconnects += 1
@@ -160,7 +161,7 @@ class CameraFeed:
     def status(self) -> dict[str, Any]:
         frame = self.latest()
         return {
-            "uri": self.spec.uri,
+            "uri": self.spec.shown,
             "kind": self.spec.kind,
             "state": str(self.state),
             "error": self.error,
@@ -333,51 +334,13 @@ class PyAVSource(Source):
             container.seek(0)
 
 
-class ScriptedPath:
-    """The demo robot's slow scripted motion until a robot driver moves it: it stands still,
-    turns to look left, stands, looks right, stands, and turns back, rolling a little forward
-    and back as it turns. ``pose()`` -> (x m, y m, heading rad).
-
-    The stops are real: while the pose does not change the demo cameras are not re-rendered
-    (a still camera's frames are the same picture), which keeps the demo light on the CPU.
-    """
-
-    #: (duration s, heading rad at the end, x m at the end) of each leg, from (0, 0) at rest.
-    LEGS = (
-        (4.0, 0.0, 0.0),
-        (3.0, 0.35, 0.1),
-        (4.0, 0.35, 0.1),
-        (5.0, -0.35, -0.1),
-        (4.0, -0.35, -0.1),
-        (3.0, 0.0, 0.0),
-    )
-
-    def __init__(self, speed: float = 1.0) -> None:
-        self.speed = speed
-        self._t0 = time.monotonic()
-        self.period_s = sum(leg[0] for leg in self.LEGS)
-
-    def at(self, t: float) -> tuple[float, float, float]:
-        t = (t * self.speed) % self.period_s
-        heading = x = 0.0
-        for duration, h1, x1 in self.LEGS:
-            if t <= duration:
-                s = 0.5 - 0.5 * math.cos(math.pi * t / duration)  # eased
-                return x + (x1 - x) * s, 0.0, heading + (h1 - heading) * s
-            t -= duration
-            heading, x = h1, x1
-        return x, 0.0, heading
-
-    def pose(self) -> tuple[float, float, float]:
-        return self.at(time.monotonic() - self._t0)
-
-
 PoseProvider = Callable[[], tuple[float, float, float]]
 
 
 class DemoSource(Source):
-    """Renders the demo rig's FF and DF views at ``fps`` from the pose of ``pose`` (in a render
-    process of its own, see :mod:`server.demo`)."""
+    """Renders the demo rig's FF and DF views at ``fps`` from the robot pose ``pose()`` gives
+    (the robot driver's, so driving moves the view; the origin without one), in a render
+    process of its own (see :mod:`server.demo`)."""
 
     def __init__(
         self,
@@ -389,7 +352,7 @@ class DemoSource(Source):
         super().__init__(list(feeds.values()), settings)
         self.named = feeds
         self.rig = rig
-        self.pose = pose or ScriptedPath().pose
+        self.pose = pose or (lambda: (0.0, 0.0, 0.0))
         self.last_render_ms = 0.0
 
     def frames(self) -> Iterator[None]:

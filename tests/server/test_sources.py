@@ -3,13 +3,14 @@ that never open reported as such (naming the device)."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
-from server.settings import load_settings
+from server.settings import load_settings, parse_camera_uri
 from server.sources import (
     CameraFeed,
     CameraState,
@@ -126,3 +127,15 @@ def test_reconnects_with_exponential_backoff(settings):
     assert src.delays[4:7] == pytest.approx([0.05, 0.1, 0.2])
     assert feed.reconnects == 1 and feed.status()["frames"] == 3
     assert feed.state is CameraState.STOPPED
+
+
+def test_an_rtsp_password_never_shows_in_status_or_errors():
+    from server.sources import CameraFeed, CameraState
+
+    spec = parse_camera_uri("rtsp://admin:hunter2@10.0.0.5:554/stream1")
+    feed = CameraFeed("ff", spec)
+    feed.set_state(CameraState.RECONNECTING, f"{spec.uri}: Connection refused")
+    st = feed.status()
+    assert "hunter2" not in json.dumps(st)
+    assert st["uri"] == "rtsp://admin:***@10.0.0.5:554/stream1"
+    assert st["error"] == "rtsp://admin:***@10.0.0.5:554/stream1: Connection refused"
