@@ -117,13 +117,14 @@ export class ControlClient extends EventTarget {
     this._connect();
   }
 
-  /** Stop the robot and close for good (leaving the page). */
+  /** Close for good (leaving the page); the driver stops the robot first. */
   close() {
     this._stopped = true;
     clearInterval(this._timer);
     clearTimeout(this._retryTimer);
     if (this.ws) {
-      this._send({ type: "stop" });
+      // The driver stops its robot before leaving; a viewer leaving must not stop another's.
+      if (this.isDriver) this._send({ type: "stop" });
       try { this.ws.close(1000, "page closed"); } catch (e) { /* closing */ }
     }
     this._setConn("closed");

@@ -1,9 +1,10 @@
 // Continuous driving from any input: each source (a finger on the video, the joystick, the
 // keyboard, a gamepad) sets its wish {linear, angular} while active and null when let go.
-// The newest active wish is sent at once, then again every 50 ms (20 Hz) while held, even
-// when it does not change; when the last source lets go, one `stop` is sent.
+// The newest active wish is sent at once, a change of it within 20 ms, and the same wish again
+// every 50 ms (20 Hz) while held; when the last source lets go, one `stop` is sent.
 
 const PERIOD_MS = 50;
+const MIN_GAP_MS = 20; // changes: at most 50 messages/s (the server allows 60)
 
 export class DriveMixer extends EventTarget {
   /** @param {import("./control.js").ControlClient} control */
@@ -15,6 +16,7 @@ export class DriveMixer extends EventTarget {
     this.current = null; // {source, linear, angular} being sent
     this.lastDriveAt = 0;
     this.refusedAt = 0;
+    this.drove = false; // drive messages were sent since the last stop
     this._timer = null;
   }
 
@@ -31,7 +33,7 @@ export class DriveMixer extends EventTarget {
       if (old && old.linear === wish.linear && old.angular === wish.angular) return;
       this.wishes.set(source, { linear: wish.linear, angular: wish.angular, at: performance.now() });
     }
-    this._pump(true);
+    this._pump();
   }
 
   /** STOP: forget every wish; the sources held now are ignored until released. */
@@ -39,6 +41,7 @@ export class DriveMixer extends EventTarget {
     for (const source of this.wishes.keys()) this.halted.add(source);
     this.wishes.clear();
     this.current = null;
+    this.drove = false;
     clearTimeout(this._timer);
     this._timer = null;
     this._emit();
@@ -56,37 +59,42 @@ export class DriveMixer extends EventTarget {
     return best;
   }
 
-  _pump(news = false) {
+  _pump() {
+    clearTimeout(this._timer);
+    this._timer = null;
     const wish = this._newest();
     if (!wish) {
-      clearTimeout(this._timer);
-      this._timer = null;
       if (this.current) {
         this.current = null;
-        this.control.stop();
+        // Only a page that was driving stops the robot on letting go: a viewer's touch must
+        // not stop someone else's drive (STOP, the button, always does).
+        if (this.drove) this.control.stop();
+        this.drove = false;
         this._emit();
       }
       return;
     }
     const now = performance.now();
     const since = now - this.lastDriveAt;
-    const changed = !this.current || this.current.source !== wish.source ||
-      this.current.linear !== wish.linear || this.current.angular !== wish.angular;
-    const first = !this.current;
-    if (first || since >= PERIOD_MS - 2 || (news && changed && since >= PERIOD_MS / 2)) {
+    const cur = this.current;
+    const changed = !cur || cur.source !== wish.source || cur.linear !== wish.linear ||
+      cur.angular !== wish.angular;
+    // The first wish goes at once; a change after MIN_GAP_MS; the same wish every PERIOD_MS.
+    const wait = !cur ? 0 : (changed ? MIN_GAP_MS : PERIOD_MS) - since;
+    let next = wait;
+    if (wait <= 1) {
       this.current = wish;
       this.lastDriveAt = now;
-      if (!this.control.drive(wish.linear, wish.angular) && now - this.refusedAt > 1500) {
+      if (this.control.drive(wish.linear, wish.angular)) {
+        this.drove = true;
+      } else if (now - this.refusedAt > 1500) {
         this.refusedAt = now;
         this.dispatchEvent(new CustomEvent("refused", { detail: this.control.whyNot() }));
       }
       this._emit();
+      next = PERIOD_MS;
     }
-    if (!this._timer || news) {
-      clearTimeout(this._timer);
-      const wait = Math.max(5, this.lastDriveAt + PERIOD_MS - performance.now());
-      this._timer = setTimeout(() => { this._timer = null; this._pump(); }, wait);
-    }
+    this._timer = setTimeout(() => this._pump(), next);
   }
 
   _emit() {

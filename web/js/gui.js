@@ -71,11 +71,12 @@ export class Joystick {
 }
 
 /** The speed slider (10-100 % of the limits) for joystick, keys and gamepad. */
-export function speedSlider(input, label, control) {
+export function speedSlider(input, label, control, detail = null) {
   const show = () => {
     speed.value = Number(input.value) / 100;
     const ml = control.limits.max_linear * speed.value;
-    label.textContent = `Speed ${input.value}% (${ml.toFixed(2)} m/s)`;
+    label.textContent = `Speed ${input.value}%`;
+    if (detail) detail.textContent = `up to ${ml.toFixed(2)} m/s`;
   };
   input.addEventListener("input", show);
   control.addEventListener("change", show);

@@ -42,7 +42,16 @@ export class Overlay {
 
   watch(stream, probe) {
     setInterval(() => {
-      this.el.fps.textContent = `${stream.fps.toFixed(1)} fps`;
+      // Frames presented over the last 1.5 s (stream.fps is refreshed only once a second).
+      const now = performance.timeOrigin + performance.now();
+      const times = stream.frameTimes;
+      const span = times.length ? Math.min(1500, now - times[0]) : 0;
+      let n = 0;
+      for (let i = times.length - 1; i >= 0 && times[i] > now - span; i--) n++;
+      const known = span >= 500 || (times.length && now - times.at(-1) > 1000);
+      const fps = known && span > 0 ? (1000 * n) / span : 0;
+      this.el.fps.textContent = known ? `${fps.toFixed(1)} fps` : "– fps";
+      this.el.fps.className = "pill" + (known ? (fps < 1 ? " bad" : fps < 15 ? " warn" : "") : "");
       if (probe.enabled) {
         const p50 = probe.percentile(0.5);
         this.el.latency.hidden = false;
@@ -84,7 +93,11 @@ export class Overlay {
       if (e.error === "held" && e.for === "take") {
         this.toast("View only: someone else is driving.", "warn");
       } else if (e.error === "unauthorized") {
-        this.toast(`Driving refused: ${e.message || "an access token is needed"}`, "bad");
+        // The token form says it (and asks for the token); a toast only once it is dismissed.
+        const form = this.el.tokenForm;
+        if (!form || form.dataset.dismissed === "1") {
+          this.toast(`Driving refused: ${e.message || "an access token is needed"}`, "bad");
+        }
       } else {
         this.toast(e.message || e.error || "the server refused that", "bad");
       }
@@ -139,7 +152,8 @@ export class Overlay {
     if (form) {
       form.hidden = !control.tokenNeeded || form.dataset.dismissed === "1";
       if (this.el.tokenReason) {
-        this.el.tokenReason.textContent = `Driving refused: ${control.tokenReason || "an access token is needed"}.`;
+        const why = control.tokenReason || "an access token is needed";
+        this.el.tokenReason.textContent = `${why.charAt(0).toUpperCase()}${why.slice(1)}.`;
       }
     }
     if (this.marks) this.marks.setState(control.state);
