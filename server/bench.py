@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from stitching.commands import size_arg
+
 CHROMIUM = "/usr/bin/chromium"
 #: DESIGN.md's flags for WebRTC in headless Chromium, plus loopback ICE candidates (the
 #: service offers only 127.0.0.1 in tests and the bench: no traffic leaves the machine).
@@ -70,7 +72,7 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=30.0, help="measured streaming time")
     p.add_argument("--realign-at", type=float, default=10.0, help="s into the run (<0: never)")
     p.add_argument("--soak", type=float, default=0.0, help="then stream this long (s) for RSS")
-    p.add_argument("--size", default="1280x720", help="camera size WxH")
+    p.add_argument("--size", type=size_arg, default=(1280, 720), help="camera size WxH")
     p.add_argument("--fps", type=int, default=30, help="camera frame rate")
     p.add_argument("--work-dir", default="out/bench-serve", help="clips, state, logs")
     p.add_argument("--chromium", default=CHROMIUM)
@@ -283,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.chromium).exists():
         print(f"bench serve needs Chromium at {args.chromium} (apt-get install chromium)")
         return 2
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    w, h = args.size
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     clips = make_clips(work, (w, h), args.fps)

@@ -10,14 +10,6 @@ BANNER_BG = (0, 0, 170)  # BGR dark red
 BANNER_FG = (255, 255, 255)
 
 
-def fit_size(size: tuple[int, int], max_size: tuple[int, int]) -> tuple[int, int]:
-    """``size`` (w, h) scaled down (never up) to fit ``max_size``, both sides made even by
-    dropping at most one pixel (I420 needs even sides)."""
-    w, h = size
-    scale = min(1.0, max_size[0] / w, max_size[1] / h)
-    return max(2, int(w * scale) & ~1), max(2, int(h * scale) & ~1)
-
-
 def to_output(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``frame`` at ``size``: cropped when it is at most one pixel larger (odd sides), else
     resized."""

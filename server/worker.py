@@ -99,10 +99,15 @@ class LoadedModel:
 def load_model(path: str, model_id: str, layout: Layout, sample: dict | None) -> LoadedModel:
     """Load the model, build its Stitcher and check it on ``sample`` frames (or black ones)."""
     import stitching
+    from stitching.images import fit_size
 
-    from .compose import fit_size, to_size
+    from .compose import to_size
 
     model = stitching.AlignmentModel.load(path)
+    # Stitched straight at the video's size: no resize after, no pixel made only to be dropped.
+    out_size = fit_size(model.canvas_size, layout.output_max)
+    if out_size != tuple(model.canvas_size):
+        model = model.scaled_to(out_size)
     stitcher = stitching.Stitcher(model)
     sizes = {n: tuple(model.image_size(n)) for n in NAMES}
     # Check: one stitch of the newest frames (or black frames) of the model's size.
@@ -116,7 +121,7 @@ def load_model(path: str, model_id: str, layout: Layout, sample: dict | None) ->
     if out.shape != (h, w, 3):
         raise ValueError(f"the new model stitches {out.shape}, expected {(h, w, 3)}")
     stitcher = stitching.Stitcher(model)  # fresh temporal state for the stream
-    return LoadedModel(model_id, path, model, stitcher, sizes, fit_size((w, h), layout.output_max))
+    return LoadedModel(model_id, path, model, stitcher, sizes, out_size)
 
 
 class _Worker:
@@ -178,7 +183,9 @@ class _Worker:
             self.send("model", self._model_info(loaded))
 
     def process(self, job: dict) -> dict:
-        from .compose import banner, blank, fit_size, preview, to_i420, to_output, to_size
+        from stitching.images import fit_size
+
+        from .compose import banner, blank, preview, to_i420, to_output, to_size
 
         self._swap()
         t0 = time.perf_counter()

@@ -21,6 +21,17 @@ from .errors import AlignmentError, FrameSizeError
 EXIT_OK, EXIT_FAILED, EXIT_ALIGN, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
+def size_arg(text: str) -> tuple[int, int]:
+    """An argparse type: ``WIDTHxHEIGHT`` (pixels) -> (width, height)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give WIDTHxHEIGHT, e.g. 1280x720") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be positive")
+    return w, h
+
+
 def _err(message: str) -> None:
     print(f"telestitch: {message}", file=sys.stderr)
 

@@ -87,3 +87,11 @@ def valid_mask(image: np.ndarray, dark: int = 12) -> np.ndarray:
     # Erode by two pixels: the rim of a fisheye circle is a blurred, vignetted ring.
     mask = cv2.erode(mask, np.ones((5, 5), np.uint8))
     return mask.astype(bool)
+
+
+def fit_size(size: tuple[int, int], max_size: tuple[int, int]) -> tuple[int, int]:
+    """``size`` (w, h) scaled down (never up) to fit ``max_size``, both sides made even by
+    dropping at most one pixel (I420 video needs even sides)."""
+    w, h = size
+    scale = min(1.0, max_size[0] / w, max_size[1] / h)
+    return max(2, int(w * scale) & ~1), max(2, int(h * scale) & ~1)

@@ -61,6 +61,23 @@ class AlignmentModel:
         default_factory=lambda: (np.zeros((0, 2)), np.zeros((0, 2)))
     )
 
+    def scaled_to(self, size: tuple[int, int]) -> AlignmentModel:
+        """The same alignment on a canvas of ``size`` (width, height) pixels: every canvas
+        point ``p`` moves to ``(p + 0.5) * size / canvas_size - 0.5`` (pixel centres stay
+        centres). Stitching straight onto the video's size costs only the pixels shown, and
+        resamples each input once instead of twice."""
+        w, h = self.canvas_size
+        sw, sh = int(size[0]), int(size[1])
+        if sw < 1 or sh < 1:
+            raise ValueError(f"canvas size must be positive, got {size}")
+        ratio = np.array([sw / w, sh / h])
+        warps = {
+            n: MeshWarp(m.image_size, m.step, (m.vertices + 0.5) * ratio - 0.5)
+            for n, m in self.warps.items()
+        }
+        stats = {**self.stats, "canvas_scale": [round(float(r), 6) for r in ratio]}
+        return AlignmentModel((sw, sh), warps, self.valid, stats, self.inlier_matches)
+
     def image_size(self, name: str) -> tuple[int, int]:
         """(width, height) of the input image ``name`` the model was made for."""
         return self._warp(name).image_size

@@ -242,3 +242,33 @@ def test_seam_avoids_a_strong_difference(model, scene):
     # The block's pixels all come from one side (DF: the seam passed above it, or FF).
     block = mask[y_seam - 6 : y_seam + 6, cx - 16 : cx + 16]
     assert block.mean() < 0.1 or block.mean() > 0.9
+
+
+def test_a_model_scaled_to_the_video_size_stitches_what_a_resize_would_show(carpark_model, carpark):
+    """``scaled_to`` moves every canvas point p to (p + 0.5) * ratio - 0.5; stitching on the
+    scaled canvas matches the full-size stitch resized (INTER_AREA), away from the seam band
+    where the two seams may differ."""
+    ff, df = carpark
+    w, h = carpark_model.canvas_size
+    size = (int(w * 0.55) & ~1, int(h * 0.55) & ~1)
+    small = carpark_model.scaled_to(size)
+    assert small.canvas_size == size
+    ratio = np.array(size) / np.array([w, h])
+    pts = np.array([[10.0, 20.0], [300.0, 200.0], [600.0, 400.0]])
+    for name in ("ff", "df"):
+        big_pts = carpark_model.map_points(name, pts)
+        ok = np.isfinite(big_pts).all(axis=1)
+        got = small.map_points(name, pts)[ok]
+        assert got == pytest.approx((big_pts[ok] + 0.5) * ratio - 0.5, abs=1e-6)
+    full = stitching.Stitcher(carpark_model, exposure=False)
+    scaled = stitching.Stitcher(small, exposure=False)
+    a = cv2.resize(full.stitch(ff, df), size, interpolation=cv2.INTER_AREA)
+    b = scaled.stitch(ff, df)
+    shown = small.coverage_mask("ff") | small.coverage_mask("df")
+    keep = shown & outside(scaled.band, b.shape[:2])
+    keep = cv2.erode(keep.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # edges resample
+    diff = np.abs(a.astype(int) - b.astype(int))[keep]
+    assert keep.sum() > 0.3 * keep.size
+    assert np.median(diff) <= 2 and np.percentile(diff, 99) <= 25
+    with pytest.raises(ValueError, match="positive"):
+        carpark_model.scaled_to((0, 10))

@@ -8,6 +8,8 @@ import sys
 
 from pydantic import ValidationError
 
+from stitching.commands import size_arg
+
 from ..settings import SettingsError, load_settings
 from .ground import FloorPoint, GroundError, GroundPlane, GroundPoints
 
@@ -20,14 +22,6 @@ def _point(text: str) -> FloorPoint:
         raise argparse.ArgumentTypeError(
             f"{text!r}: give U,V,X,Y (video pixel, then metres ahead and to the left)"
         ) from None
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give WIDTHxHEIGHT, e.g. 610x720") from None
-    return w, h
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -51,7 +45,7 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="settings file (for the state directory)")
     p.add_argument(
         "--video-size",
-        type=_size,
+        type=size_arg,
         metavar="WxH",
         help="size of the video the pixels are in (without --url; the server knows it)",
     )

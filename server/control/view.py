@@ -10,7 +10,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..compose import fit_size
+from stitching.images import fit_size
+
 from .ground import GroundPlane
 
 

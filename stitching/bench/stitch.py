@@ -21,7 +21,9 @@ import numpy as np
 
 from .. import quality
 from ..align import align
+from ..commands import size_arg
 from ..errors import AlignmentError
+from ..images import fit_size
 from ..stitcher import STAGES, Stitcher
 
 #: Acceptance bounds of issue 3.
@@ -41,6 +43,9 @@ class Row:
     remap_ms: float = float("nan")
     runs_ms: list = field(default_factory=list)  # the median of every repeat
     shares: dict = field(default_factory=dict)
+    video: tuple[int, int] | None = None  # canvas scaled to the video size (--video)
+    video_ms: float = float("nan")
+    video_remap_ms: float = float("nan")
     jitter_t: float = float("nan")
     jitter_free: float = float("nan")
     error: str = ""
@@ -92,29 +97,19 @@ def _resize(pair, size):
     return tuple(cv2.resize(im, size, interpolation=cv2.INTER_LINEAR) for im in pair)
 
 
-def measure(
-    rig_name: str, size, frames, clean, calls: int, temporal_weight: float, repeat: int = 1
-) -> Row:
-    """One row: speed (best of ``repeat`` runs of ``calls`` interleaved stitch + remap calls,
-    each run's median) and jitter, for ``rig_name`` at input ``size``."""
-    row = Row(rig_name, tuple(size))
-    ff0, df0 = _resize(clean, size)
-    try:
-        model = align(ff0, df0)
-    except AlignmentError as exc:
-        row.error = f"alignment failed: {exc}"
-        return row
-    row.canvas = tuple(model.canvas_size)
-    seq = [_resize(f, size) for f in frames]
+def time_stitch(model, seq, calls: int, repeat: int, temporal_weight: float):
+    """Best of ``repeat`` runs of ``calls`` interleaved stitch + full-canvas remap calls:
+    (stitch s, stitch thread-CPU s, remap s, stage seconds, every run's median stitch s)."""
     st = Stitcher(model, temporal_weight=temporal_weight)
     mx, my = model.float_maps("df")
     m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-    canvas = np.empty((row.canvas[1], row.canvas[0], 3), np.uint8)
+    w, h = model.canvas_size
+    canvas = np.empty((h, w, 3), np.uint8)
     for ff, df in seq[:5]:  # warm-up
         st.stitch(ff, df)
         cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
     clock, cpu = time.perf_counter, time.thread_time
-    best = None
+    best, runs = None, []
     for _ in range(repeat):
         t_stitch, t_cpu, t_remap = [], [], []
         stages = dict.fromkeys(STAGES, 0.0)
@@ -138,12 +133,44 @@ def measure(
             float(np.median(t_remap)),
             stages,
         )
-        row.runs_ms.append(1e3 * run[0])
+        runs.append(run[0])
         if best is None or run[0] < best[0]:
             best = run
-    row.ms, row.cpu_ms, row.remap_ms = (1e3 * v for v in best[:3])
-    total = sum(best[3].values())
-    row.shares = {s: best[3][s] / total for s in STAGES}
+    return (*best, runs)
+
+
+def measure(
+    rig_name: str,
+    size,
+    frames,
+    clean,
+    calls: int,
+    temporal_weight: float,
+    repeat: int = 1,
+    video_max: tuple[int, int] | None = None,
+) -> Row:
+    """One row: speed (best of ``repeat`` runs of ``calls`` interleaved stitch + remap calls,
+    each run's median) and jitter, for ``rig_name`` at input ``size``; with ``video_max``,
+    also the speed on the canvas scaled to fit it (as the live service stitches)."""
+    row = Row(rig_name, tuple(size))
+    ff0, df0 = _resize(clean, size)
+    try:
+        model = align(ff0, df0)
+    except AlignmentError as exc:
+        row.error = f"alignment failed: {exc}"
+        return row
+    row.canvas = tuple(model.canvas_size)
+    seq = [_resize(f, size) for f in frames]
+    stitch_s, cpu_s, remap_s, stages, runs = time_stitch(model, seq, calls, repeat, temporal_weight)
+    row.ms, row.cpu_ms, row.remap_ms = 1e3 * stitch_s, 1e3 * cpu_s, 1e3 * remap_s
+    row.runs_ms = [1e3 * v for v in runs]
+    total = sum(stages.values())
+    row.shares = {s: stages[s] / total for s in STAGES}
+    if video_max is not None:
+        row.video = fit_size(row.canvas, video_max)
+        small = model.scaled_to(row.video) if row.video != row.canvas else model
+        video_s, _, video_remap_s, _, _ = time_stitch(small, seq, calls, repeat, temporal_weight)
+        row.video_ms, row.video_remap_ms = 1e3 * video_s, 1e3 * video_remap_s
     for temporal in (True, False):
         s2 = Stitcher(model, temporal=temporal, temporal_weight=temporal_weight)
         masks = []
@@ -189,6 +216,18 @@ def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tup
             f"{r.ratio:5.2f}  {shares}  {r.jitter_t:6.3f} {r.jitter_free:6.3f} {jr:5.2f}  "
             f"{'yes' if r.passes() else 'NO'}"
         )
+    scaled = [r for r in rows if r.video is not None and not r.error]
+    if scaled:
+        print(
+            "on the canvas scaled to the video (--video; the live service stitches straight "
+            "at its output size; the ok column above stays on the model's own canvas):"
+        )
+        for r in scaled:
+            print(
+                f"  {r.rig:18s} {r.size[0]}x{r.size[1]:<4d} video {r.video[0]}x{r.video[1]}: "
+                f"{r.video_ms:6.2f} ms ({1e3 / r.video_ms:5.1f} fps), remap {r.video_remap_ms:5.2f}"
+                f" ms, ratio {r.video_ms / r.video_remap_ms:4.2f}"
+            )
     if repeat > 1:
         for r in rows:
             if r.runs_ms:
@@ -213,7 +252,7 @@ def main(args) -> int:
     if unknown:
         print(f"unknown rig(s) {', '.join(unknown)}; known: {', '.join(RIGS)}")
         return 2
-    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.size] if args.size else SIZES
+    sizes = args.size or SIZES
     rows = []
     load = os.getloadavg()
     for name in names:
@@ -230,6 +269,7 @@ def main(args) -> int:
                     args.calls,
                     args.temporal_weight,
                     args.repeat,
+                    args.video,
                 )
             )
     print_table(rows, args.calls, args.frames, args.repeat, load)
@@ -293,7 +333,10 @@ def add_command(bench_subparsers) -> None:
         help=f"rig to measure (repeatable, or 'all'; default {DEFAULT_RIG})",
     )
     p.add_argument(
-        "--size", action="append", help="input size WxH (repeatable; default 640x480 and 1280x720)"
+        "--size",
+        action="append",
+        type=size_arg,
+        help="input size WxH (repeatable; default 640x480 and 1280x720)",
     )
     p.add_argument("--frames", type=int, default=60, help="frames of the obstacle sequence")
     p.add_argument(
@@ -302,6 +345,13 @@ def add_command(bench_subparsers) -> None:
         default=0,
         metavar="N",
         help="also time `telestitch stitch` end to end on an N-frame recorded pair (e.g. 300)",
+    )
+    p.add_argument(
+        "--video",
+        type=size_arg,
+        metavar="WxH",
+        help="also time the stitch on the canvas scaled to fit this video size (the live "
+        "service's output, e.g. 1280x720)",
     )
     p.add_argument("--calls", type=int, default=200, help="timed stitch calls per run")
     p.add_argument(

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import stitching
-from server.compose import fit_size
+from stitching.images import fit_size
 
 from .harness import ServerProcess, wait_for
 

@@ -6,10 +6,11 @@ import time
 
 import numpy as np
 
-from server.compose import banner, fit_size, preview, to_size
+from server.compose import banner, preview, to_size
 from server.pairing import Pairer
 from server.settings import CameraSpec
 from server.sources import CameraFeed, CameraState
+from stitching.images import fit_size
 
 
 def test_fit_size_shrinks_only_and_keeps_even_sides():

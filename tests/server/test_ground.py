@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import stitching
-from server.compose import fit_size
 from server.control.ground import GroundError, GroundPlane, GroundPoints, demo_ground
 from server.control.view import VideoView
+from stitching.images import fit_size
 from stitching.scenes import RIGS, Pose, Renderer
 
 PIXELS = np.array([[100, 500], [500, 500], [50, 700], [550, 700]], float)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import stitching
-from server.compose import fit_size
 from server.pairing import Pairer
 from server.settings import CameraSpec
 from server.sources import CameraFeed, CameraState, FrameBus
 from server.worker import OutputFrame, WorkerClient
+from stitching.images import fit_size
 
 from .harness import wait_for
 
