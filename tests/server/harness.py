@@ -115,6 +115,18 @@ class ServerProcess:
             self._log.close()
 
 
+def file_server(directory: Path, videos: dict[str, Path], **settings: Any) -> ServerProcess:
+    """The service on two looping clips (``videos["ff"]``, ``videos["df"]``), its state and
+    log in ``directory``."""
+    return ServerProcess(
+        directory / "state",
+        directory / "server.log",
+        ff=f"file:{videos['ff']}",
+        df=f"file:{videos['df']}",
+        **settings,
+    )
+
+
 class RtspStream:
     """One GStreamer RTSP server (tests/rtsp_server.py under the system Python)."""
 

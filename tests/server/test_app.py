@@ -16,18 +16,13 @@ import pytest
 import stitching
 from stitching.images import fit_size
 
-from .harness import ServerProcess, wait_for
+from .harness import ServerProcess, file_server, wait_for
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, carpark_videos):
     d = tmp_path_factory.mktemp("app")
-    s = ServerProcess(
-        d / "state",
-        d / "server.log",
-        ff=f"file:{carpark_videos['ff']}",
-        df=f"file:{carpark_videos['df']}",
-    ).start()
+    s = file_server(d, carpark_videos).start()
     try:
         s.wait_healthy()
         wait_for(lambda: s.status()["model"], 120, "the initial alignment", interval=0.25)

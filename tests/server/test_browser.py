@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
+from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, file_server, require, wait_for
 
 MIN_FPS = 25.0
 SECONDS = 10.0
@@ -97,13 +97,7 @@ def test_h264_plays_too(tmp_path, carpark_videos):
     require(CHROMIUM, "chromium")
     from playwright.sync_api import sync_playwright
 
-    server = ServerProcess(
-        tmp_path / "state",
-        tmp_path / "server.log",
-        ff=f"file:{carpark_videos['ff']}",
-        df=f"file:{carpark_videos['df']}",
-        codecs='["H264"]',
-    ).start()
+    server = file_server(tmp_path, carpark_videos, codecs='["H264"]').start()
     try:
         server.wait_healthy()
         with sync_playwright() as pw:

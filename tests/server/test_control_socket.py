@@ -12,19 +12,13 @@ import sys
 import pytest
 import websockets
 
-from .harness import ROOT, ServerProcess, wait_for
+from .harness import ROOT, file_server, wait_for
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, carpark_videos):
     d = tmp_path_factory.mktemp("control")
-    s = ServerProcess(
-        d / "state",
-        d / "server.log",
-        ff=f"file:{carpark_videos['ff']}",
-        df=f"file:{carpark_videos['df']}",
-        token="tok-123",
-    ).start()
+    s = file_server(d, carpark_videos, token="tok-123").start()
     try:
         s.wait_healthy()
         wait_for(lambda: s.status()["model"], 120, "the initial alignment", interval=0.25)
@@ -130,14 +124,7 @@ def test_the_ground_plane_is_set_over_rest_and_from_the_cli(server):
 
 
 def test_watching_can_require_the_token(tmp_path, carpark_videos):
-    s = ServerProcess(
-        tmp_path / "state",
-        tmp_path / "server.log",
-        ff=f"file:{carpark_videos['ff']}",
-        df=f"file:{carpark_videos['df']}",
-        token="tok-123",
-        view_requires_token="true",
-    ).start()
+    s = file_server(tmp_path, carpark_videos, token="tok-123", view_requires_token="true").start()
     try:
         s.wait_healthy()
 
