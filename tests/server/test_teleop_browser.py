@@ -70,13 +70,15 @@ def browser():
 class Opened:
     """A page of its own browser context (its own localStorage)."""
 
-    def __init__(self, browser, server, page: str, token: bool = True, viewport=TABLET, **kw):
+    def __init__(
+        self, browser, server, page: str, token: bool = True, viewport=TABLET, query="", **kw
+    ):
         self.context = browser.new_context(viewport=viewport, **kw)
         self.page = self.context.new_page()
         self.errors: list[str] = []
         self.page.on("pageerror", lambda e: self.errors.append(str(e)))
-        query = f"?token={TOKEN}" if token else ""
-        self.page.goto(server.url + PAGES[page] + query)
+        params = [p for p in (query, f"token={TOKEN}" if token else "") if p]
+        self.page.goto(server.url + PAGES[page] + ("?" + "&".join(params) if params else ""))
         wait_for(lambda: self.js("window.telestitch.stream.frames > 3"), 60, f"{page}: video")
         wait_for(lambda: self.js("window.telestitch.control.open"), 20, f"{page}: control")
 
@@ -470,3 +472,42 @@ def test_control_reconnects_and_takes_control_again(server, opened):
     wait_for(lambda: o.js("window.telestitch.control.you") not in (None, first), 5, "a new socket")
     o.wait_role("driver", timeout=5)
     assert server.status()["control"]["holder"] == o.js("window.telestitch.control.you")
+
+
+FAKE_GAMEPAD = """() => {
+  const buttons = Array.from({length: 17}, () => ({pressed: false, touched: false, value: 0}));
+  window.__pad = {id: "test pad", index: 0, connected: true, mapping: "standard",
+                  axes: [0, 0, 0, 0], buttons, timestamp: performance.now()};
+  navigator.getGamepads = () => [window.__pad, null, null, null];
+  window.dispatchEvent(new Event("gamepadconnected"));
+}"""
+
+
+def test_gamepad_left_stick_drives_and_button_a_stops(server, opened):
+    o = opened("tvui")
+    o.wait_role("driver")
+    wait_still(server)
+    o.js(FAKE_GAMEPAD)
+    o.js("() => { window.__pad.axes[1] = -0.9; window.__pad.axes[0] = 0.3; }")  # up, a bit right
+    r = wait_for(lambda: (s := robot(server))["speeds"]["linear"] > 0.05 and s, 3, "pad drive")
+    assert r["speeds"]["angular"] <= 0, r  # right = clockwise
+    o.js("() => { window.__pad.buttons[0].pressed = true; window.__pad.buttons[0].value = 1; }")
+    wait_for(lambda: not moving(robot(server)), 0.5, "button A to stop the robot")
+    o.js("() => { window.__pad.buttons[0].pressed = false; window.__pad.buttons[0].value = 0; }")
+    time.sleep(0.4)  # the stick is still pushed: it stays stopped until centred
+    assert not moving(robot(server))
+    o.js("() => { window.__pad.axes[0] = 0; window.__pad.axes[1] = 0; }")
+    time.sleep(0.2)
+    o.js("() => { window.__pad.axes[1] = -0.9; }")
+    wait_for(lambda: robot(server)["speeds"]["linear"] > 0.05, 3, "the pad to drive again")
+    o.js("() => { window.__pad.axes[1] = 0; }")
+    wait_for(lambda: not moving(robot(server)), 1, "the centred stick to stop the robot")
+
+
+def test_view_mode_does_not_take_control_until_asked(server, opened):
+    o = opened("tvui", query="view=1")
+    time.sleep(0.5)
+    assert o.role() == "free" and server.status()["control"]["holder"] is None
+    assert "view=1" in o.page.url and "token" not in o.page.url
+    o.page.locator("#take").click()
+    o.wait_role("driver")

@@ -123,37 +123,40 @@ export class Overlay {
   }
 
   _controlState(control) {
+    // Called at 10 Hz (every `state`): touch the DOM only where something changed.
     const role = control.role;
     const ctl = this.el.ctl;
     if (ctl) {
       const conn = control.open ? "connected" : control.conn;
       const detail = !control.open && control.connDetail ? `: ${control.connDetail}` : "";
-      ctl.textContent = `control ${conn}${detail}`;
-      ctl.className = "pill " + (control.open ? "good" : control.conn === "connecting" ? "" : "bad");
+      put(ctl, "textContent", `control ${conn}${detail}`);
+      put(ctl, "className", "pill " + (control.open ? "good" : control.conn === "connecting" ? "" : "bad"));
     }
     const el = this.el.role;
     if (el) {
+      const goal = control.state && control.state.goal;
       const text = {
         offline: control.conn === "closed" && control.tokenNeeded ? "Token needed"
           : "Control offline",
-        driver: control.state && control.state.goal ? "Driving: going to the tapped point"
-          : "Driving",
+        driver: !goal ? "Driving"
+          : goal.kind === "face" ? "Driving: turning to the tapped point"
+            : "Driving: going to the tapped point",
         token: "Token needed: view only",
         viewer: "View only: someone else is driving",
         free: "Not driving: control is free",
       }[role];
-      el.textContent = text;
-      el.dataset.role = role;
-      document.body.dataset.role = role;
+      put(el, "textContent", text);
+      if (el.dataset.role !== role) el.dataset.role = role;
+      if (document.body.dataset.role !== role) document.body.dataset.role = role;
     }
-    if (this.el.take) this.el.take.hidden = role !== "free";
-    if (this.el.release) this.el.release.hidden = role !== "driver";
+    if (this.el.take) put(this.el.take, "hidden", role !== "free");
+    if (this.el.release) put(this.el.release, "hidden", role !== "driver");
     const form = this.el.tokenForm;
     if (form) {
-      form.hidden = !control.tokenNeeded || form.dataset.dismissed === "1";
+      put(form, "hidden", !control.tokenNeeded || form.dataset.dismissed === "1");
       if (this.el.tokenReason) {
         const why = control.tokenReason || "an access token is needed";
-        this.el.tokenReason.textContent = `${why.charAt(0).toUpperCase()}${why.slice(1)}.`;
+        put(this.el.tokenReason, "textContent", `${why.charAt(0).toUpperCase()}${why.slice(1)}.`);
       }
     }
     if (this.marks) this.marks.setState(control.state);
@@ -212,7 +215,13 @@ export class Marks {
 
   setState(state) {
     this.state = state;
-    this.redraw();
+    // Only the path, the goal and the video size are drawn from the state.
+    const key = state ? JSON.stringify([state.path, state.goal && [state.goal.u, state.goal.v],
+      state.video && [state.video.width, state.video.height]]) : "";
+    if (key !== this._key) {
+      this._key = key;
+      this.redraw();
+    }
   }
 
   setDrag(drag) {
@@ -226,7 +235,12 @@ export class Marks {
 
   _draw() {
     const c = this.canvas;
-    const rect = c.getBoundingClientRect();
+    const st = this.state;
+    const empty = !this.tap && !this.drag && !(st && (st.goal || (st.path && st.path.length)));
+    // An empty canvas is not shown at all: nothing to composite over every video frame.
+    c.hidden = empty;
+    if (empty) return;
+    const rect = (c.parentElement || c).getBoundingClientRect();
     const dpr = window.devicePixelRatio || 1;
     const w = Math.round(rect.width * dpr);
     const h = Math.round(rect.height * dpr);
@@ -239,7 +253,6 @@ export class Marks {
     ctx.clearRect(0, 0, w, h);
     ctx.setTransform(dpr, 0, 0, dpr, -rect.left * dpr, -rect.top * dpr); // client coordinates
     let again = false;
-    const st = this.state;
     const size = this.size;
     const toClient = (u, v) => videoToClient(this.video, u, v, size);
     if (st && st.path && st.path.length >= 2) {
@@ -303,7 +316,12 @@ export class Marks {
       }
     }
     if (again) this.redraw();
+    else if (!this.drag && !(st && (st.goal || (st.path && st.path.length)))) c.hidden = true;
   }
+}
+
+function put(el, prop, value) {
+  if (el[prop] !== value) el[prop] = value;
 }
 
 function ring(ctx, x, y, r, color, width) {
