@@ -106,7 +106,10 @@ def router(teleop: Teleop, web_dir: Path | None) -> APIRouter:
             plane = GroundPlane.from_request(points, size)
         except GroundError as exc:
             raise HTTPException(400, str(exc)) from None
-        await asyncio.to_thread(teleop.set_ground, plane)
+        try:
+            plane = await asyncio.to_thread(teleop.set_ground, plane, points)
+        except GroundError as exc:
+            raise HTTPException(400, str(exc)) from None
         return plane.as_dict()
 
     return api

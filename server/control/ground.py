@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,13 @@ class GroundPoints(BaseModel):
         None, description="(width, height) of the video the pixels are in (default: current)"
     )
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) video pixels and (N, 2) floor points."""
+        return (
+            np.array([[p.u, p.v] for p in self.points], float),
+            np.array([[p.x, p.y] for p in self.points], float),
+        )
+
 
 class GroundError(ValueError):
     """Points from which no ground homography can be made."""
@@ -60,6 +67,11 @@ class GroundPlane:
     video_size: tuple[int, int]
     source: str  # "demo:RIG", "set" (PUT / CLI)
     rms_m: float = 0.0  # fit residual over the points it was made from, metres
+    #: The floor points as camera pixels: (camera, image x, image y, floor x, floor y) rows.
+    #: A camera pixel keeps showing the same floor point when a realignment changes the
+    #: canvas, so the plane is refitted from these for a new model (``model_id``).
+    anchors: tuple[tuple[str, float, float, float, float], ...] = ()
+    model_id: str | None = None
 
     def __post_init__(self) -> None:
         h = np.asarray(self.homography, np.float64)
@@ -139,6 +151,8 @@ class GroundPlane:
             "video_size": list(self.video_size),
             "source": self.source,
             "rms_m": round(self.rms_m, 4),
+            "anchors": [list(a) for a in self.anchors],
+            "model_id": self.model_id,
         }
 
     def save(self, state_dir: Path) -> Path:
@@ -161,18 +175,91 @@ class GroundPlane:
                 tuple(int(v) for v in data["video_size"]),  # type: ignore[arg-type]
                 str(data.get("source", "set")),
                 float(data.get("rms_m", 0.0)),
+                tuple(
+                    (str(c), float(x), float(y), float(fx), float(fy))
+                    for c, x, y, fx, fy in data.get("anchors", [])
+                ),
+                data.get("model_id"),
             )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise GroundError(f"{path} is not a ground homography: {exc}") from None
 
     @classmethod
     def from_request(cls, request: GroundPoints, video_size: tuple[int, int]) -> GroundPlane:
-        pixels = np.array([[p.u, p.v] for p in request.points])
-        floor = np.array([[p.x, p.y] for p in request.points])
+        pixels, floor = request.arrays()
         for name, pts in (("pixels", pixels), ("floor points", floor)):
             if _collinear_triple(pts):
                 raise GroundError(f"three of the {name} lie on a line: spread them out")
         return cls.fit(pixels, floor, request.video_size or video_size, "set")
+
+
+def canvas_to_video(points: np.ndarray, canvas_size, video_size) -> np.ndarray:
+    """Canvas pixels -> pixels of the video the canvas is scaled to (pixel centres stay
+    centres, as ``AlignmentModel.scaled_to``)."""
+    ratio = np.array(video_size, float) / np.array(canvas_size, float)
+    return (np.asarray(points, float) + 0.5) * ratio - 0.5
+
+
+def video_to_canvas(points: np.ndarray, canvas_size, video_size) -> np.ndarray:
+    ratio = np.array(video_size, float) / np.array(canvas_size, float)
+    return (np.asarray(points, float) + 0.5) / ratio - 0.5
+
+
+def anchored(
+    plane: GroundPlane, pixels: np.ndarray, floor: np.ndarray, model: Any, model_id: str
+) -> GroundPlane:
+    """``plane``, fitted to video ``pixels`` / ``floor`` points, with those points tied to
+    camera pixels of ``model`` (the alignment of the video they were read from): each video
+    pixel goes back to the canvas and, through the model's inverse maps, to the DF pixel it
+    shows (else the FF pixel)."""
+    canvas = video_to_canvas(pixels, model.canvas_size, plane.video_size)
+    anchors = []
+    for (cx, cy), (fx, fy) in zip(canvas, floor, strict=True):
+        for camera in ("df", "ff"):
+            pixel = _inverse_map(model.float_maps(camera), cx, cy)
+            if pixel is not None:
+                anchors.append((camera, *pixel, float(fx), float(fy)))
+                break
+        else:
+            raise GroundError(f"video pixel ({cx:.0f}, {cy:.0f}) shows neither camera")
+    return replace(plane, anchors=tuple(anchors), model_id=model_id)
+
+
+def _inverse_map(maps: tuple[np.ndarray, np.ndarray], x: float, y: float):
+    """The image pixel that canvas point (x, y) shows, bilinear between the four canvas
+    pixels around it; None unless all four show the image."""
+    map_x, map_y = maps
+    h, w = map_x.shape
+    c0, r0 = int(np.floor(x)), int(np.floor(y))
+    if not (0 <= c0 < w - 1 and 0 <= r0 < h - 1):
+        return None
+    cell_x = map_x[r0 : r0 + 2, c0 : c0 + 2]
+    if (cell_x < 0).any():
+        return None
+    a, b = x - c0, y - r0
+    weights = np.array([[(1 - a) * (1 - b), a * (1 - b)], [(1 - a) * b, a * b]])
+    cell_y = map_y[r0 : r0 + 2, c0 : c0 + 2]
+    return float((cell_x * weights).sum()), float((cell_y * weights).sum())
+
+
+def refitted(
+    plane: GroundPlane, model: Any, video_size: tuple[int, int], model_id: str
+) -> GroundPlane | None:
+    """``plane`` for a new alignment ``model``: its anchors' camera pixels carried onto the
+    new canvas and video and the homography fitted again (None when they left the canvas)."""
+    video = np.array(
+        [
+            canvas_to_video(
+                model.map_points(camera, np.array([[x, y]]))[0], model.canvas_size, video_size
+            )
+            for camera, x, y, _, _ in plane.anchors
+        ]
+    )
+    floor = np.array([[a[3], a[4]] for a in plane.anchors])
+    if len(video) < 4 or not np.isfinite(video).all():
+        return None
+    fit = GroundPlane.fit(video, floor, video_size, plane.source)
+    return replace(fit, anchors=plane.anchors, model_id=model_id)
 
 
 def _collinear_triple(pts: np.ndarray) -> bool:
@@ -210,8 +297,7 @@ def demo_ground(
     pixels = pixels * np.array([iw / cam.lens.width, ih / cam.lens.height])
     canvas = np.full_like(pixels, np.nan)
     canvas[seen] = model.map_points("df", pixels[seen])
-    cw, ch = model.canvas_size
-    video = canvas * np.array([video_size[0] / cw, video_size[1] / ch])
+    video = canvas_to_video(canvas, model.canvas_size, video_size)
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(video).all(axis=1) & (video[:, 1] > ff_bottom_v)
     if ok.sum() < 12:

@@ -11,7 +11,7 @@ from typing import Any
 
 from ..settings import Settings
 from .drivers import Driver, SimDriver
-from .ground import GroundError, GroundPlane, demo_ground
+from .ground import GroundError, GroundPlane, GroundPoints, anchored, demo_ground, refitted
 from .hub import ControlHub
 from .rosbridge import RosbridgeDriver
 from .view import VideoView
@@ -90,20 +90,33 @@ class Teleop:
         except GroundError as exc:
             self.ground_error = str(exc)
             saved = None
+        view = VideoView.from_model(model, self.output_max, None, model_id)
+        if saved is not None and saved.anchors and saved.model_id != model_id:
+            # A realignment moved the canvas: the same camera pixels, the same floor points.
+            moved = refitted(saved, model, view.size, model_id)
+            if moved is None:
+                self.ground_error = "the ground plane's points left the video: set it again"
+            else:
+                moved.save(self.settings.state_dir)
+                log.info("control: ground plane carried over to model %s", model_id)
+            saved = moved
         if saved is not None:
             return saved
         if self.demo_rig is not None:
-            view = VideoView.from_model(model, self.output_max, None, model_id)
             return demo_ground(self.demo_rig, model, view.size, view.ff_bottom)
         return None
 
-    def set_ground(self, plane: GroundPlane) -> None:
-        """A ground plane set by the owner: saved, and used from now on."""
+    def set_ground(self, plane: GroundPlane, request: GroundPoints) -> GroundPlane:
+        """A ground plane set by the owner: tied to camera pixels (so that it survives a
+        realignment), saved, and used from now on."""
+        view = self.hub.view
+        if view is not None and self._model is not None:
+            plane = anchored(plane, *request.arrays(), self._model, view.model_id or "")
         plane.save(self.settings.state_dir)
         self.ground_error = None
-        view = self.hub.view
         if view is not None:
             self._set_view(plane, view.model_id or "")
+        return plane
 
     @property
     def video_size(self) -> tuple[int, int] | None:

@@ -12,7 +12,7 @@ import numpy as np
 
 from stitching.images import fit_size
 
-from .ground import GroundPlane
+from .ground import GroundPlane, canvas_to_video
 
 
 @dataclass(frozen=True)
@@ -32,9 +32,8 @@ class VideoView:
         size = fit_size(model.canvas_size, output_max)
         w, h = model.image_size("ff")
         corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-        outline = model.map_points("ff", corners)
-        cw, ch = model.canvas_size
-        return cls(size, outline * np.array([size[0] / cw, size[1] / ch]), ground, model_id)
+        outline = canvas_to_video(model.map_points("ff", corners), model.canvas_size, size)
+        return cls(size, outline, ground, model_id)
 
     def in_ff(self, u: float, v: float) -> bool:
         """True when pixel (u, v) shows the FF image."""

@@ -98,12 +98,16 @@ def test_the_ground_plane_is_set_over_rest_and_from_the_cli(server):
     r = server.client.get("/api/ground")
     assert r.status_code == 404 and "PUT /api/ground" in r.json()["detail"]
     size = server.status()["output"]["size"]
-    points = [
-        {"u": 100, "v": size[1] - 200, "x": 2.0, "y": 1.0},
-        {"u": size[0] - 100, "v": size[1] - 200, "x": 2.0, "y": -1.0},
-        {"u": 50, "v": size[1] - 10, "x": 0.6, "y": 0.5},
-        {"u": size[0] - 50, "v": size[1] - 10, "x": 0.6, "y": -0.5},
+    w, h = size
+    points = [  # floor marks seen in the video (the canvas corners show no camera)
+        {"u": round(0.3 * w), "v": round(0.7 * h), "x": 2.0, "y": 1.0},
+        {"u": round(0.7 * w), "v": round(0.7 * h), "x": 2.0, "y": -1.0},
+        {"u": round(0.2 * w), "v": round(0.9 * h), "x": 0.6, "y": 0.5},
+        {"u": round(0.8 * w), "v": round(0.9 * h), "x": 0.6, "y": -0.5},
     ]
+    corner = [{**p, "u": 0, "v": 0} if i == 0 else p for i, p in enumerate(points)]
+    r = server.client.put("/api/ground", json={"points": corner})
+    assert r.status_code == 400 and "shows neither camera" in r.json()["detail"]
     line = [{"u": 10 * i, "v": 10 * i, "x": i, "y": i + 1} for i in range(1, 5)]
     r = server.client.put("/api/ground", json={"points": line})
     assert r.status_code == 400 and "on a line" in r.json()["detail"]
@@ -121,6 +125,18 @@ def test_the_ground_plane_is_set_over_rest_and_from_the_cli(server):
     assert h != got["homography"]
     bad = subprocess.run(cli[:-1], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "at least 4" in bad.stderr
+
+    # A realignment moves the canvas: the plane follows its camera pixels to the new model.
+    before = server.client.get("/api/ground").json()
+    assert before["model_id"] == server.status()["model"]["id"] and len(before["anchors"]) == 4
+    job = server.client.post("/api/realign").json()
+    wait_for(lambda: server.client.get(job["url"]).json()["state"] == "done", 60, "realign")
+    after = wait_for(
+        lambda: (g := server.client.get("/api/ground").json())["model_id"] == job["id"] and g,
+        10,
+        "the ground plane on the new model",
+    )
+    assert after["anchors"] == before["anchors"] and after["source"] == "set"
 
 
 def test_watching_can_require_the_token(tmp_path, carpark_videos):

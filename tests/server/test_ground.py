@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 import stitching
-from server.control.ground import GroundError, GroundPlane, GroundPoints, demo_ground
+from server.control.ground import (
+    GroundError,
+    GroundPlane,
+    GroundPoints,
+    anchored,
+    canvas_to_video,
+    demo_ground,
+    refitted,
+    video_to_canvas,
+)
 from server.control.view import VideoView
 from stitching.images import fit_size
 from stitching.scenes import RIGS, Pose, Renderer
@@ -72,3 +81,38 @@ def test_demo_ground_matches_the_rigs_floor(rig):
     assert ok.sum() > 20
     err = np.linalg.norm(plane.floor_points(video[ok]) - floor[seen][ok], axis=1)
     assert np.percentile(err, 90) < 0.15, np.percentile(err, [50, 90, 100])
+
+
+def test_a_set_plane_follows_its_camera_pixels_to_a_new_alignment(carpark_model):
+    """Anchored to the DF/FF pixels its points show, a plane set on one model's video is
+    refitted for another model whose canvas moved (here: shifted 40 px right, 30 px down)."""
+    model = carpark_model
+    size = fit_size(model.canvas_size, (1280, 720))
+    w, h = size
+    pixels = np.array(
+        [[0.3 * w, 0.75 * h], [0.7 * w, 0.75 * h], [0.2 * w, 0.9 * h], [0.8 * w, 0.9 * h]]
+    )
+    request = GroundPoints(
+        points=[
+            {"u": u, "v": v, "x": x, "y": y} for (u, v), (x, y) in zip(pixels, FLOOR, strict=True)
+        ]
+    )
+    plane = anchored(GroundPlane.from_request(request, size), *request.arrays(), model, "a")
+    assert [a[0] for a in plane.anchors] and plane.model_id == "a"
+
+    shift = np.array([40.0, 30.0])
+    cw, ch = model.canvas_size
+    moved = stitching.AlignmentModel(
+        (cw + 40, ch + 30),
+        {n: m.translated(shift) for n, m in model.warps.items()},
+        model.valid,
+    )
+    new_size = fit_size(moved.canvas_size, (1280, 720))
+    again = refitted(plane, moved, new_size, "b")
+    assert again.model_id == "b" and again.anchors == plane.anchors
+    # The same floor points now sit at the moved pixels.
+    new_pixels = canvas_to_video(
+        video_to_canvas(pixels, model.canvas_size, size) + shift, moved.canvas_size, new_size
+    )
+    assert again.floor_points(new_pixels) == pytest.approx(FLOOR, abs=0.01)
+    assert not np.allclose(again.homography, plane.homography)
