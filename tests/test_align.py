@@ -117,13 +117,11 @@ def test_absurd_canvas_is_refused():
 def test_real_pairs_align_better_than_one_global_homography(name):
     from stitching.bench.align import REAL_PAIRS, real_pairs
 
-    from .shared_data import SHARED
+    from .shared_data import data_path
 
     files = {n: (a, b) for n, a, b in REAL_PAIRS}
-    real_image(f"pairs/{files[name][0]}")  # skips when ../shared is absent
-    results = dict(
-        (n, (ours, ref)) for n, ours, ref in real_pairs(SHARED / "pairs", only=name) if n == name
-    )
+    folder = data_path(f"pairs/{files[name][0]}").parent  # skips a pair we may not ship
+    results = dict((n, (ours, ref)) for n, ours, ref in real_pairs(folder, only=name) if n == name)
     ours, reference = results[name]
     assert float(ours) > float(reference)
 

@@ -52,18 +52,9 @@ def carpark_videos(carpark, media_dir) -> dict[str, Path]:
 @pytest.fixture(scope="session")
 def unrelated_video(media_dir) -> Path:
     """A texture that shares nothing with the carpark: alignment with it must fail."""
-    image = real_image("textures/" + _first_texture(), width=640)
+    image = real_image("textures/boat1.jpg", width=640)
     image = cv2.resize(image, (640, 480), interpolation=cv2.INTER_AREA)
     return write_video(media_dir / "unrelated.mp4", image)
-
-
-def _first_texture() -> str:
-    from ..shared_data import SHARED
-
-    names = sorted(p.name for p in (SHARED / "textures").glob("*.jpg"))
-    if not names:
-        pytest.skip("no textures in ../shared/data/textures")
-    return names[0]
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -125,6 +125,19 @@ def file_server(directory: Path, videos: dict[str, Path], **settings: Any) -> Se
         df=f"file:{videos['df']}",
         **settings,
     )
+
+
+def aligned(server: ServerProcess) -> Iterator[ServerProcess]:
+    """For a module fixture: ``server`` started, healthy and aligned; stopped after, with
+    its log's tail printed."""
+    server.start()
+    try:
+        server.wait_healthy()
+        wait_for(lambda: server.status()["model"], 120, "the initial alignment", interval=0.25)
+        yield server
+    finally:
+        server.stop()
+        print(server.log_tail(30))
 
 
 class RtspStream:

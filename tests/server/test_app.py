@@ -16,20 +16,13 @@ import pytest
 import stitching
 from stitching.images import fit_size
 
-from .harness import ServerProcess, file_server, wait_for
+from .harness import ServerProcess, aligned, file_server, wait_for
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, carpark_videos):
     d = tmp_path_factory.mktemp("app")
-    s = file_server(d, carpark_videos).start()
-    try:
-        s.wait_healthy()
-        wait_for(lambda: s.status()["model"], 120, "the initial alignment", interval=0.25)
-        yield s
-    finally:
-        s.stop()
-        print(s.log_tail(30))
+    yield from aligned(file_server(d, carpark_videos))
 
 
 def test_aligns_at_start_on_the_first_good_pair_and_saves_it(server):

@@ -12,20 +12,13 @@ import sys
 import pytest
 import websockets
 
-from .harness import ROOT, file_server, wait_for
+from .harness import ROOT, aligned, file_server, wait_for
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, carpark_videos):
     d = tmp_path_factory.mktemp("control")
-    s = file_server(d, carpark_videos, token="tok-123").start()
-    try:
-        s.wait_healthy()
-        wait_for(lambda: s.status()["model"], 120, "the initial alignment", interval=0.25)
-        yield s
-    finally:
-        s.stop()
-        print(s.log_tail(30))
+    yield from aligned(file_server(d, carpark_videos, token="tok-123"))
 
 
 def ws_url(server, query: str = "") -> str:
