@@ -307,3 +307,32 @@ def test_a_viewer_never_moves_the_robot_and_the_driver_stays_within_limits(linea
     send(hub, holder, type="drive", linear=linear, angular=angular)
     v, w = hub._drive
     assert abs(v) <= hub.settings.max_linear and abs(w) <= hub.settings.max_angular
+
+
+def test_a_new_command_cancels_the_goal():
+    hub = with_view(make_hub())
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    send(hub, c, type="goto", u=300, v=500)
+    assert hub.goal is not None
+    send(hub, c, type="drive", linear=0.0, angular=0.3)
+    assert hub.goal is None and hub._drive == (0.0, 0.3)
+    send(hub, c, type="goto", u=300, v=500)
+    send(hub, c, type="goto", u=100, v=150)  # the newest tap wins
+    assert hub.goal.kind == "face"
+
+
+def test_without_a_token_the_hub_warns_at_start(caplog):
+    import asyncio
+
+    async def start_stop(hub):
+        await hub.start()
+        await hub.stop()
+
+    with caplog.at_level("WARNING", logger="server.control.hub"):
+        asyncio.run(start_stop(make_hub()))
+    assert any("anyone who can open the page can drive" in r.message for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="server.control.hub"):
+        asyncio.run(start_stop(make_hub(token="t")))
+    assert not caplog.records
