@@ -6,13 +6,13 @@ import asyncio
 import json
 import logging
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
 import cv2
-from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
@@ -51,12 +51,10 @@ def web_dir(settings: Settings) -> Path | None:
     return d if d.is_dir() else None
 
 
-def create_app(
-    settings: Settings, service: Service | None = None, routers: Sequence[APIRouter] = ()
-) -> FastAPI:
-    """The app; its lifespan starts and stops the service (cameras, worker, alignment).
-    ``routers`` (e.g. the control websocket, more pages) are included before the static
-    files of ``web/``, which take every path left."""
+def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
+    """The app; its lifespan starts and stops the service (cameras, worker, alignment,
+    teleoperation). The control routes come before the static files of ``web/``, which
+    take every path left."""
     svc = service or Service(settings)
     metrics = Metrics(svc)
     svc.metrics = metrics
@@ -162,8 +160,7 @@ def create_app(
         return Answer(**answer)
 
     static = web_dir(settings)
-    for router in (control_router(svc.teleop, static), *routers):
-        app.include_router(router)
+    app.include_router(control_router(svc.teleop, static))
 
     if static is not None:
         app.mount("/", StaticFiles(directory=static, html=True), name="web")
