@@ -34,6 +34,11 @@ from .seam import DPSeamFinder, SeamPath
 #: (the DP's cost is one Python iteration per cell column); rows are sampled twice as finely.
 SEAM_COLUMNS = 100
 STAGES = ("exposure", "warp", "seam", "compose", "blend", "output")
+#: ``cv2.convertMaps(..., CV_16SC2)`` tables: 2**TABLE_BITS sub-pixel steps per pixel.
+TABLE_BITS = 5
+TABLE_STEPS = 1 << TABLE_BITS
+#: A table is affine when a fitted affine map is within this of it (its steps: 1/32 px).
+AFFINE_TOLERANCE_PX = 0.05
 
 
 @dataclass(frozen=True)
@@ -164,8 +169,10 @@ class Stitcher:
             for n in self._tables
         }
 
-        # FF: a pure integer translation is copied, not remapped.
+        # FF: a pure integer translation is copied, an affine map (FF scaled to the video,
+        # or a transposed layout) warped by warpAffine (~4x faster than remap), else remapped.
         self._ff_offset = self._translation(self._tables["ff"], self._sizes["ff"])
+        self._ff_affine = None if self._ff_offset else self._affine(self._tables["ff"])
         fx0, fy0, fx1, fy1 = self._tables["ff"][0]
         self._ff_rect = (fx0, fy0, fx1, fy1)
         self._ff_buf = None if self._ff_offset else np.zeros((fy1 - fy0, fx1 - fx0, 3), np.uint8)
@@ -249,6 +256,47 @@ class Stitcher:
         if not same[mask].all() or sx < 0 or sy < 0 or sx + w > iw or sy + h > ih:
             return None
         return sx, sy
+
+    def _affine(self, table) -> np.ndarray | None:
+        """The 2x3 matrix ``M`` with image pixel = ``M @ (x - x0, y - y0, 1)`` when the table
+        is an affine map to within its fixed-point steps (1/32 px), else None."""
+        (x0, y0, x1, y1), map1, map2 = table
+        ys, xs = np.nonzero(self._ffm[y0:y1, x0:x1])
+        if len(xs) < 3:
+            return None
+        frac = map2[ys, xs].astype(np.int64)
+        target = np.c_[
+            map1[ys, xs, 0] + (frac & (TABLE_STEPS - 1)) / TABLE_STEPS,
+            map1[ys, xs, 1] + (frac >> TABLE_BITS) / TABLE_STEPS,
+        ]
+        design = np.c_[xs, ys, np.ones(len(xs))]
+        coef, *_ = np.linalg.lstsq(design, target, rcond=None)
+        if np.abs(design @ coef - target).max() > AFFINE_TOLERANCE_PX:
+            return None
+        return np.ascontiguousarray(coef.T)
+
+    def _warp_ff(self, ff: np.ndarray) -> np.ndarray:
+        """FF over its rect, as the stitcher composes it (not FF's pixels: black)."""
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        if self._ff_offset is not None:
+            sx, sy = self._ff_offset
+            return ff[sy : sy + fy1 - fy0, sx : sx + fx1 - fx0]
+        if self._ff_affine is not None:
+            F = cv2.warpAffine(
+                ff,
+                self._ff_affine,
+                (fx1 - fx0, fy1 - fy0),
+                dst=self._ff_buf,
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT,
+            )
+        else:
+            _, fm1, fm2 = self._tables["ff"]
+            F = cv2.remap(
+                ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf, borderMode=cv2.BORDER_CONSTANT
+            )
+        cv2.copyTo(self._ff_zeros, self._ff_blank8, F)
+        return F
 
     def _pixels(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ys, xs = np.nonzero(mask)  # row-major: already sorted by row
@@ -370,16 +418,7 @@ class Stitcher:
         Od = buf[dy0:dy1, dx0:dx1]
         cv2.remap(df, dm1, dm2, cv2.INTER_LINEAR, dst=Od, borderMode=cv2.BORDER_CONSTANT)
         cv2.copyTo(self._df_zeros, self._df_blank8, Od)
-        fx0, fy0, fx1, fy1 = self._ff_rect
-        if self._ff_offset is not None:
-            sx, sy = self._ff_offset
-            F = ff[sy : sy + fy1 - fy0, sx : sx + fx1 - fx0]
-        else:
-            _, fm1, fm2 = self._tables["ff"]
-            F = cv2.remap(
-                ff, fm1, fm2, cv2.INTER_LINEAR, dst=self._ff_buf, borderMode=cv2.BORDER_CONSTANT
-            )
-            cv2.copyTo(self._ff_zeros, self._ff_blank8, F)
+        F = self._warp_ff(ff)
         t2 = clock()
         nb = self._find_seam(F, buf)
         t3 = clock()
@@ -538,6 +577,12 @@ class Stitcher:
     def warped(self, name: str, image: np.ndarray) -> np.ndarray:
         """``image`` warped onto the model's canvas exactly as the stitcher composes it
         (DF with the current gains applied)."""
-        if name == "df" and self.compensator is not None:
-            image = self.compensator.apply(image)
-        return self.model.warp(name, image)
+        if name == "df":
+            if self.compensator is not None:
+                image = self.compensator.apply(image)
+            return self.model.warp(name, image)
+        fx0, fy0, fx1, fy1 = self._ff_rect
+        internal = np.zeros(self._shape + image.shape[2:], image.dtype)
+        internal[fy0:fy1, fx0:fx1] = self._warp_ff(self._check(image, "ff"))
+        internal[~self._ffm] = 0
+        return self.layout.to_model(internal)

@@ -272,3 +272,32 @@ def test_a_model_scaled_to_the_video_size_stitches_what_a_resize_would_show(carp
     assert np.median(diff) <= 2 and np.percentile(diff, 99) <= 25
     with pytest.raises(ValueError, match="positive"):
         carpark_model.scaled_to((0, 10))
+
+
+def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_model, carpark):
+    """FF scaled to the video (or in a transposed layout) is an affine map: warpAffine
+    samples it as the remap tables do up to their 1/32 px steps (a grey level or two on
+    sharp edges), and the frame outside the band is still exactly the stitcher's warped
+    images. A bent FF mesh is not affine."""
+    ff, df = carpark
+    w, h = carpark_model.canvas_size
+    small = carpark_model.scaled_to((int(w * 0.7) & ~1, int(h * 0.7) & ~1))
+    st = stitching.Stitcher(small)
+    assert st._ff_offset is None and st._ff_affine is not None
+    frame = st.stitch(ff, df)
+    keep = outside(st.band, frame.shape[:2])
+    np.testing.assert_array_equal(frame[keep], hard_composite(st, ff, df)[keep])
+    diff = np.abs(st.warped("ff", ff).astype(int) - small.warp("ff", ff).astype(int))
+    assert np.mean(diff <= 1) > 0.995 and diff.max() <= 4
+
+    bent = small.warps["ff"].vertices.copy()
+    bent[..., 1] += 3.0 * np.sin(bent[..., 0] / 40.0)
+    model = stitching.AlignmentModel(
+        small.canvas_size,
+        {
+            "ff": MeshWarp(small.warps["ff"].image_size, small.warps["ff"].step, bent),
+            "df": small.warps["df"],
+        },
+        small.valid,
+    )
+    assert stitching.Stitcher(model)._ff_affine is None
