@@ -110,6 +110,53 @@ DEFAULT_TEMPORAL_WEIGHT = 0.5
 DEFAULT_BANDS = 3
 #: Blend tiling: the fixed cost of one more tile, in pixels of band area.
 TILE_OVERHEAD_PX = 5000
+#: DF remap tiling: the fixed cost of one more ``cv2.remap`` call, in pixels remapped.
+REMAP_TILE_OVERHEAD_PX = 3000
+REMAP_BAND_ROWS = 8
+#: A run of columns at least this wide without DF splits a band (narrower ones are bridged).
+REMAP_MIN_GAP_PX = 24
+
+
+def cover(
+    mask: np.ndarray,
+    overhead_px: int,
+    band_rows: int = REMAP_BAND_ROWS,
+    min_gap_px: int = REMAP_MIN_GAP_PX,
+):
+    """Rectangles (y0, y1, x0, x1) that together cover every True pixel of ``mask``, chosen
+    greedily to keep (area + ``overhead_px`` per rectangle) small: each band of
+    ``band_rows`` rows is cut into column spans at gaps of ``min_gap_px`` or more, and a
+    band joins the rectangles above it when it has as many spans and widening them wastes
+    fewer pixels than a rectangle costs."""
+    h, w = mask.shape
+    groups: list[list] = []  # [y0, y1, [(x0, x1), ...]]
+    for y0 in range(0, h, band_rows):
+        y1 = min(h, y0 + band_rows)
+        cols = np.flatnonzero(mask[y0:y1].any(axis=0))
+        if len(cols) == 0:
+            continue
+        cuts = np.flatnonzero(np.diff(cols) > min_gap_px)
+        spans = [
+            (int(cols[a]), int(cols[b]) + 1)
+            for a, b in zip(np.r_[0, cuts + 1], np.r_[cuts, len(cols) - 1], strict=True)
+        ]
+        last = groups[-1] if groups else None
+        if last is not None and last[1] == y0 and len(last[2]) == len(spans):
+            union = [
+                (min(a0, b0), max(a1, b1))
+                for (a0, a1), (b0, b1) in zip(last[2], spans, strict=True)
+            ]
+            grown = sum(
+                (u1 - u0) - (a1 - a0) for (u0, u1), (a0, a1) in zip(union, last[2], strict=True)
+            )
+            waste = grown * (last[1] - last[0]) + sum(
+                (u1 - u0) - (b1 - b0) for (u0, u1), (b0, b1) in zip(union, spans, strict=True)
+            ) * (y1 - y0)
+            if waste < overhead_px * len(spans):
+                last[1], last[2] = y1, union
+                continue
+        groups.append([y0, y1, spans])
+    return [(g0, g1, x0, x1) for g0, g1, spans in groups for x0, x1 in spans]
 
 
 class Stitcher:
@@ -195,6 +242,13 @@ class Stitcher:
         self._ff_only8 = (self._ffm & ~self._dfm).view(np.uint8)
         dx0, dy0, dx1, dy1 = self._tables["df"][0]
         self._df_blank8 = np.ascontiguousarray(neither[dy0:dy1, dx0:dx1]).view(np.uint8)
+        # DF is remapped only where it shows (its ROI also spans FF-only and empty canvas).
+        _, dm1, dm2 = self._tables["df"]
+        Od = self._out[dy0:dy1, dx0:dx1]
+        self._df_tiles = [
+            (dm1[a:b, c:d], dm2[a:b, c:d], Od[a:b, c:d])
+            for a, b, c, d in cover(self._dfm[dy0:dy1, dx0:dx1], REMAP_TILE_OVERHEAD_PX)
+        ]
         self._df_zeros = np.zeros((dy1 - dy0, dx1 - dx0, 3), np.uint8)
         # Pixels of FF's remap buffer that show nothing (only when FF is remapped).
         self._ff_blank8 = np.ascontiguousarray(~self._ffm[fy0:fy1, fx0:fx1]).view(np.uint8)
@@ -414,9 +468,10 @@ class Stitcher:
             )
             df = self.compensator.apply(df, out=self._df_gain_buf)
         t1 = clock()
-        (dx0, dy0, dx1, dy1), dm1, dm2 = self._tables["df"]
+        (dx0, dy0, dx1, dy1), _, _ = self._tables["df"]
         Od = buf[dy0:dy1, dx0:dx1]
-        cv2.remap(df, dm1, dm2, cv2.INTER_LINEAR, dst=Od, borderMode=cv2.BORDER_CONSTANT)
+        for m1, m2, dst in self._df_tiles:
+            cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
         cv2.copyTo(self._df_zeros, self._df_blank8, Od)
         F = self._warp_ff(ff)
         t2 = clock()

@@ -15,6 +15,7 @@ import stitching
 from stitching.mesh import MeshWarp
 from stitching.model import AlignmentModel
 from stitching.quality import seam_jitter
+from stitching.stitcher import cover
 
 SIZE = (320, 240)
 
@@ -301,3 +302,45 @@ def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_mod
         small.valid,
     )
     assert stitching.Stitcher(model)._ff_affine is None
+
+
+def test_cover_takes_every_true_pixel_in_few_rectangles():
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:300, 0:400]
+    ring = ((yy - 150) ** 2 + (xx - 200) ** 2 < 140**2) & ~((yy < 120) & (abs(xx - 200) < 90))
+    for mask in (ring, rng.random((97, 61)) < 0.02, np.zeros((10, 10), bool)):
+        rects = cover(mask, overhead_px=3000)
+        covered = np.zeros_like(mask)
+        for y0, y1, x0, x1 in rects:
+            assert 0 <= y0 < y1 <= mask.shape[0] and 0 <= x0 < x1 <= mask.shape[1]
+            covered[y0:y1, x0:x1] = True
+        assert not (mask & ~covered).any()
+    rects = cover(ring, overhead_px=3000)
+    area = sum((y1 - y0) * (x1 - x0) for y0, y1, x0, x1 in rects)
+    assert len(rects) < 40 and area < 0.9 * ring.shape[0] * ring.shape[1]
+
+
+@pytest.fixture(scope="module")
+def rig_pair():
+    """A demo rig's views and their model: the DF shows only part of its canvas ROI."""
+    from stitching.scenes import RIGS, render_pair
+
+    pair = render_pair(RIGS["room_a"], noise_sigma=2, seed=1)
+    return pair.ff, pair.df, stitching.align(pair.ff, pair.df)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.6])
+def test_tiled_df_remap_gives_the_same_frames_as_one_remap(rig_pair, scale):
+    ff, df, model = rig_pair
+    w, h = model.canvas_size
+    if scale != 1:
+        model = model.scaled_to((int(w * scale) & ~1, int(h * scale) & ~1))
+    tiled = stitching.Stitcher(model)
+    whole = stitching.Stitcher(model)
+    (x0, y0, x1, y1), m1, m2 = whole._tables["df"]
+    whole._df_tiles = [(m1, m2, whole._out[y0:y1, x0:x1])]
+    remapped = sum(t[2].shape[0] * t[2].shape[1] for t in tiled._df_tiles)
+    assert len(tiled._df_tiles) > 1 and remapped < 0.95 * (x1 - x0) * (y1 - y0)
+    for k in range(3):
+        a, b = tiled.stitch(ff, df), whole.stitch(ff, df)
+        np.testing.assert_array_equal(a, b, err_msg=f"frame {k}")
