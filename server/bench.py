@@ -310,6 +310,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The browser's own counters for the received video (WebRTC inbound-rtp statistics).
+INBOUND_STATS_JS = """async () => {
+  const pc = window.telestitch.stream.pc;
+  if (!pc) return null;
+  for (const s of (await pc.getStats()).values()) {
+    if (s.type === "inbound-rtp" && s.kind === "video") {
+      return {received: s.framesReceived, decoded: s.framesDecoded, dropped: s.framesDropped};
+    }
+  }
+  return null;
+}"""
+
+
 def _measure(args, service: Service, browser) -> dict[str, Any]:
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(service.url + f"/?probe=1&jitter={args.jitter_ms:g}")
@@ -325,6 +338,7 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
     ]
     cpu0 = cpu_seconds(server_pids + browser_pids)
     status0 = service.get("/api/status")
+    inbound0 = page.evaluate(INBOUND_STATS_JS)
     t0 = time.time() * 1000
     realign: dict[str, Any] = {}
     job = None
@@ -354,6 +368,7 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
     t1 = time.time() * 1000
     cpu1 = cpu_seconds(server_pids + browser_pids)
     status1 = service.get("/api/status")
+    inbound1 = page.evaluate(INBOUND_STATS_JS)
     deadline = time.monotonic() + 30
     while job is not None and "in_use_s" not in realign and time.monotonic() < deadline:
         watch_realign()  # a realignment still running at the end of the window
@@ -385,6 +400,11 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
         "cpu_service_pct": round(sum(used[p] for p in server_pids if p in used) / wall * 100, 1),
         "cpu_browser_pct": round(sum(used[p] for p in browser_pids if p in used) / wall * 100, 1),
         "output_size": status1["output"]["size"],
+        "browser_frames": (
+            {k: round(((inbound1[k] or 0) - (inbound0[k] or 0)) / wall, 2) for k in inbound1}
+            if inbound0 and inbound1
+            else None
+        ),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
     }
     out["cpu_share_pct"] = round((out["cpu_service_pct"] + out["cpu_browser_pct"]) / ncpu, 1)
@@ -454,6 +474,12 @@ def _report(r: dict[str, Any]) -> None:
         f"{min(out) if out else '-'}  [{_verdict(ok)} {TARGET_FPS:.0f} fps sustained]"
     )
     p(f"  per second             {r['fps_per_second']}")
+    bf = r.get("browser_frames")
+    if bf:
+        p(
+            f"  browser per second     {bf['received']} received, {bf['decoded']} decoded, "
+            f"{bf['dropped']} dropped before display (WebRTC inbound-rtp)"
+        )
     p(
         f"  service stitched fps   {r['server_fps']:.1f} (cameras {r['camera_fps']}), "
         f"worker ms p50 {r['stitch_ms_p50']} p95 {r['stitch_ms_p95']}"
