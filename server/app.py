@@ -77,6 +77,15 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.state.service = svc
     app.state.settings = settings
 
+    def check_viewer(request: Request) -> None:
+        """With ``view_requires_token``, the video and the snapshot need the token too (in
+        the ``X-Telestitch-Token`` header or ``?token=``)."""
+        if not settings.view_requires_token:
+            return
+        token = request.headers.get("x-telestitch-token") or request.query_params.get("token")
+        if not svc.teleop.hub.token_ok(token):
+            raise HTTPException(401, "this robot needs its token to watch: open ?token=...")
+
     @app.get("/api/status", summary="Cameras, stitching, viewers, model, uptime")
     async def status() -> dict[str, Any]:
         return svc.status()
@@ -98,9 +107,14 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
         "/api/snapshot.jpg",
         summary="The newest FDF frame as JPEG",
         response_class=Response,
-        responses={200: {"content": {"image/jpeg": {}}}, 503: {"description": "no frame yet"}},
+        responses={
+            200: {"content": {"image/jpeg": {}}},
+            401: {"description": "watching needs the token (view_requires_token)"},
+            503: {"description": "no frame yet"},
+        },
     )
-    async def snapshot() -> Response:
+    async def snapshot(request: Request) -> Response:
+        check_viewer(request)
         frame = svc.hub.latest
         if frame is None:
             raise HTTPException(503, "no frame has been stitched yet")
@@ -143,9 +157,13 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
         "/api/webrtc/offer",
         summary="WebRTC signalling: the browser's SDP offer in, the answer out",
         response_model=Answer,
-        responses={400: {"description": "malformed offer (the reason is given)"}},
+        responses={
+            400: {"description": "malformed offer (the reason is given)"},
+            401: {"description": "watching needs the token (view_requires_token)"},
+        },
     )
     async def offer(request: Request) -> Answer:
+        check_viewer(request)
         body = await request.body()
         try:
             data = json.loads(body)

@@ -146,5 +146,14 @@ def test_watching_can_require_the_token(tmp_path, carpark_videos):
                 assert (await next_of(ws, "hello"))["can_drive"]
 
         asyncio.run(scenario())
+        # The video and the snapshot need it too.
+        offer = {"sdp": "v=0", "type": "offer"}
+        r = s.client.post("/api/webrtc/offer", json=offer)
+        assert r.status_code == 401 and "token" in r.json()["detail"]
+        assert s.client.get("/api/snapshot.jpg").status_code == 401
+        with_token = {"X-Telestitch-Token": "tok-123"}
+        r = s.client.post("/api/webrtc/offer", json=offer, headers=with_token)
+        assert r.status_code == 400  # past the token: this SDP is not a usable offer
+        assert s.client.get("/api/snapshot.jpg?token=tok-123").status_code in (200, 503)
     finally:
         s.stop()

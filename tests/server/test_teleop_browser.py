@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ROOT, ServerProcess, require, wait_for
+from .harness import CHROMIUM, CHROMIUM_FLAGS, ROOT, ServerProcess, file_server, require, wait_for
 
 TOKEN = "teleop-test-token"
 TABLET = {"width": 1280, "height": 800}
@@ -511,3 +511,33 @@ def test_view_mode_does_not_take_control_until_asked(server, opened):
     assert "view=1" in o.page.url and "token" not in o.page.url
     o.page.locator("#take").click()
     o.wait_role("driver")
+
+
+def test_a_robot_that_needs_its_token_to_watch_plays_with_it_only(
+    browser, tmp_path, carpark_videos
+):
+    """With TELESTITCH_VIEW_REQUIRES_TOKEN the page sends the token with its WebRTC offer:
+    with ``?token=`` the video plays; without, the offer is refused and the page asks."""
+    srv = file_server(tmp_path, carpark_videos, token=TOKEN, view_requires_token="true")
+    srv.start()
+    try:
+        srv.wait_healthy()
+        o = Opened(browser, srv, "tvui")  # waits for frames and the control socket
+        assert o.role() in ("driver", "free")
+        o.close()
+        context = browser.new_context(viewport=TABLET)
+        try:
+            page = context.new_page()
+            page.goto(srv.url + "/")
+            wait_for(
+                lambda: page.evaluate("window.telestitch.control.role") == "token",
+                20,
+                "the page to ask for the token",
+            )
+            time.sleep(1.0)
+            assert page.evaluate("window.telestitch.stream.frames") == 0
+            assert page.locator("#token-form").is_visible()
+        finally:
+            context.close()
+    finally:
+        srv.stop()

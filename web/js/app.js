@@ -20,6 +20,7 @@ export function boot() {
   const stream = new VideoStream(video, {
     onState: (s, detail) => overlay.connection(s, detail),
     jitterBufferMs: Number.isFinite(jitter) ? jitter : 0,
+    token: () => control.token, // `control` is made below, before the stream starts
   });
   const probe = new LatencyProbe(video, { force: params.get("probe") === "1" });
   overlay.watch(stream, probe);

@@ -89,9 +89,9 @@ export class ControlClient extends EventTarget {
 
   /** "offline" | "driver" | "token" | "viewer" (someone else drives) | "free". */
   get role() {
-    if (!this.open) return "offline";
     if (this.isDriver) return "driver";
-    if (this.tokenNeeded) return "token";
+    if (this.tokenNeeded) return "token"; // also when the robot closed the socket for it
+    if (!this.open) return "offline";
     const holder = this.state ? this.state.holder : null;
     if (holder) return "viewer";
     return "free";

@@ -8,12 +8,14 @@ const RETRY_MS = [500, 1000, 2000, 4000];
 export class VideoStream {
   /**
    * @param {HTMLVideoElement} video
-   * @param {{onState?: (state: string, detail?: string) => void, offerUrl?: string}} options
+   * @param {{onState?: (state: string, detail?: string) => void, offerUrl?: string, token?: () => (string|null)}} options
    */
   constructor(video, options = {}) {
     this.video = video;
     this.onState = options.onState || (() => {});
     this.offerUrl = options.offerUrl || "/api/webrtc/offer";
+    // The robot's token, for a robot that needs it even to watch (view_requires_token).
+    this.token = options.token || (() => null);
     // Target of the browser's jitter buffer (ms): 0 shows each frame as soon as it is decoded.
     this.jitterBufferMs = options.jitterBufferMs ?? 0;
     this.pc = null;
@@ -103,9 +105,12 @@ export class VideoStream {
       };
       await pc.setLocalDescription(await pc.createOffer());
       await waitForIce(pc, ICE_GATHER_TIMEOUT_MS);
+      const headers = { "Content-Type": "application/json" };
+      const token = this.token();
+      if (token) headers["X-Telestitch-Token"] = token;
       const res = await fetch(this.offerUrl, {
         method: "POST",
-        headers: { "Content-Type": "application/json" },
+        headers,
         body: JSON.stringify({ sdp: pc.localDescription.sdp, type: pc.localDescription.type }),
       });
       if (!res.ok) {
