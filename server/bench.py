@@ -312,11 +312,12 @@ def run(args: argparse.Namespace) -> int:
 
 #: The browser's own counters for the received video (WebRTC inbound-rtp statistics).
 INBOUND_STATS_JS = """async () => {
-  const pc = window.telestitch.stream.pc;
-  if (!pc) return null;
-  for (const s of (await pc.getStats()).values()) {
+  const stream = window.telestitch.stream;
+  if (!stream.pc) return null;
+  for (const s of (await stream.pc.getStats()).values()) {
     if (s.type === "inbound-rtp" && s.kind === "video") {
-      return {received: s.framesReceived, decoded: s.framesDecoded, dropped: s.framesDropped};
+      return {received: s.framesReceived, decoded: s.framesDecoded, dropped: s.framesDropped,
+              composited: stream.presentedFrames};
     }
   }
   return null;
@@ -478,7 +479,8 @@ def _report(r: dict[str, Any]) -> None:
     if bf:
         p(
             f"  browser per second     {bf['received']} received, {bf['decoded']} decoded, "
-            f"{bf['dropped']} dropped before display (WebRTC inbound-rtp)"
+            f"{bf['dropped']} dropped before display (WebRTC inbound-rtp), "
+            f"{bf.get('composited')} submitted for display (metadata.presentedFrames)"
         )
     p(
         f"  service stitched fps   {r['server_fps']:.1f} (cameras {r['camera_fps']}), "

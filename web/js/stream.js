@@ -21,6 +21,7 @@ export class VideoStream {
     this.pc = null;
     this.state = "idle";
     this.frames = 0; // frames presented (requestVideoFrameCallback)
+    this.presentedFrames = 0; // metadata.presentedFrames of the last callback
     this.frameTimes = []; // wall-clock ms of the last presented frames (for benchmarks)
     this.fps = 0;
     this.lastFrameAt = 0;
@@ -173,6 +174,10 @@ export class VideoStream {
 
   _frame(now, metadata) {
     this.frames += 1;
+    // The compositor's own count: above ``frames`` when callbacks were coalesced.
+    if (metadata && metadata.presentedFrames !== undefined) {
+      this.presentedFrames = metadata.presentedFrames;
+    }
     this.frameTimes.push(performance.timeOrigin + now);
     if (this.frameTimes.length > 40000) this.frameTimes.splice(0, 10000);
     this.lastFrameAt = now;
