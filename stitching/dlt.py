@@ -70,6 +70,9 @@ def fit_homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         raise ValueError(f"a homography needs at least 4 correspondences, got {len(src)}")
     t_src, t_dst = normalising_transform(src), normalising_transform(dst)
     a = dlt_rows(_transform(t_src, src), _transform(t_dst, dst)).reshape(-1, 9)
+    if len(a) < 9:
+        # Four points give 8 rows: the reduced SVD would then not return the null vector.
+        a = np.vstack([a, np.zeros((9 - len(a), 9))])
     _, _, vt = np.linalg.svd(a, full_matrices=False)
     return _finish(vt[-1], t_src, t_dst)[0]
 

@@ -20,6 +20,13 @@ def test_normalised_dlt_recovers_known_homography_from_exact_points():
     assert np.abs(H - H_TRUE).max() < 1e-6
 
 
+def test_normalised_dlt_is_exact_on_four_points():
+    rng = np.random.default_rng(5)
+    src = rng.uniform(0, 640, (4, 2))
+    H = fit_homography(src, apply_homography(H_TRUE, src))
+    assert np.abs(H - H_TRUE).max() < 1e-6
+
+
 def test_dlt_needs_four_points():
     with pytest.raises(ValueError, match="at least 4"):
         fit_homography(np.zeros((3, 2)), np.zeros((3, 2)))
