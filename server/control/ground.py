@@ -18,15 +18,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from stitching.dlt import apply_homography, fit_homography
 
 from .messages import ProtocolError
 
 GROUND_FILE = "ground.json"
-#: A floor point must be seen this far (``w``) on the near side of the horizon.
-HORIZON_MARGIN = 1e-9
 
 
 class FloorPoint(BaseModel):
@@ -92,8 +91,8 @@ class GroundPlane:
         floor = np.asarray(floor, np.float64).reshape(-1, 2)
         if len(pixels) < 4 or len(pixels) != len(floor):
             raise GroundError("a ground homography needs four or more point pairs")
-        h, _ = cv2.findHomography(pixels, floor, 0)
-        if h is None:
+        h = fit_homography(pixels, floor)
+        if not np.isfinite(h).all():
             raise GroundError("no homography fits these points")
         w = np.c_[pixels, np.ones(len(pixels))] @ h[2]
         if np.all(w < 0):
@@ -102,17 +101,12 @@ class GroundPlane:
             raise GroundError("the points lie on both sides of the horizon: check them")
         plane = cls(h, (int(video_size[0]), int(video_size[1])), source)
         err = plane.floor_points(pixels) - floor
-        rms = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-        return cls(h, plane.video_size, source, rms)
+        return replace(plane, rms_m=float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
 
     def floor_points(self, pixels: np.ndarray) -> np.ndarray:
         """``(N, 2)`` video pixels -> ``(N, 2)`` floor points (metres); NaN at or above the
-        horizon."""
-        p = np.c_[np.asarray(pixels, np.float64).reshape(-1, 2), np.ones(len(pixels))]
-        q = p @ self.homography.T
-        w = q[:, 2]
-        out = q[:, :2] / np.where(w > HORIZON_MARGIN, w, np.nan)[:, None]
-        return out
+        horizon (where the homography's projective depth is not positive)."""
+        return apply_homography(self.homography, np.asarray(pixels, np.float64).reshape(-1, 2))
 
     def to_floor(self, u: float, v: float, max_distance_m: float) -> tuple[float, float]:
         """The floor point a tap at ``(u, v)`` shows; :class:`ProtocolError` ``above_horizon``
@@ -132,16 +126,14 @@ class GroundPlane:
         return float(x), float(y)
 
     def to_pixels(self, floor: np.ndarray) -> np.ndarray:
-        """``(N, 2)`` robot-frame floor points -> video pixels (NaN where not in view)."""
-        inv = np.linalg.inv(self.homography)
-        p = np.c_[np.asarray(floor, np.float64).reshape(-1, 2), np.ones(len(floor))] @ inv.T
-        # On the floor side the homogeneous scale of the forward map is positive.
-        w = p[:, 2]
-        pix = p[:, :2] / np.where(np.abs(w) > 1e-12, w, np.nan)[:, None]
-        back = np.c_[pix, np.ones(len(pix))] @ self.homography[2]
-        pix[~(back > HORIZON_MARGIN)] = np.nan
+        """``(N, 2)`` robot-frame floor points -> video pixels (NaN where not in view). The
+        inverse's depth is positive exactly for floor points on the near side of the
+        horizon, as the forward map's is for their pixels."""
+        floor = np.asarray(floor, np.float64).reshape(-1, 2)
+        pix = apply_homography(np.linalg.inv(self.homography), floor)
         vw, vh = self.video_size
-        inside = (pix[:, 0] >= 0) & (pix[:, 0] <= vw) & (pix[:, 1] >= 0) & (pix[:, 1] <= vh)
+        with np.errstate(invalid="ignore"):
+            inside = (pix[:, 0] >= 0) & (pix[:, 0] <= vw) & (pix[:, 1] >= 0) & (pix[:, 1] <= vh)
         pix[~inside] = np.nan
         return pix
 
