@@ -20,6 +20,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from stitching.scenes.geometry import Pose
+
 from ..settings import Settings
 from .drivers import Driver
 from .messages import Drive, Goto, Heartbeat, ProtocolError, Release, Stop, Take, parse
@@ -268,8 +270,7 @@ class ControlHub:
             self.goal = Goal("face", x0, y0, wrap(h0 + bearing), msg.u, msg.v)
         else:
             x, y = view.ground.to_floor(msg.u, msg.v, self.settings.max_goal_m)
-            c, s = math.cos(h0), math.sin(h0)
-            wx, wy = x0 + c * x - s * y, y0 + s * x + c * y
+            wx, wy, _ = Pose(x0, y0, h0).to_world(np.array([x, y, 0.0]))
             self.goal = Goal("goto", wx, wy, math.atan2(wy - y0, wx - x0), msg.u, msg.v)
         self.goal_result = None
         self._drive = (0.0, 0.0)
@@ -282,7 +283,7 @@ class ControlHub:
         self._command = (0.0, 0.0)
         self.driver.command(0.0, 0.0)
 
-    def _wanted(self, now: float) -> tuple[float, float]:
+    def _wanted(self) -> tuple[float, float]:
         if self.goal is not None:
             return self._toward_goal(self.goal)
         return self._drive
@@ -336,7 +337,7 @@ class ControlHub:
                 )
                 self._halt()
             return
-        linear, angular = self._wanted(now)
+        linear, angular = self._wanted()
         cmd = (
             approach(self._command[0], linear, s.max_linear_accel * dt),
             approach(self._command[1], angular, s.max_angular_accel * dt),
@@ -361,12 +362,9 @@ class ControlHub:
         if goal is None or goal.kind != "goto" or view is None or view.ground is None:
             return []
         x, y, h = self.driver.pose()
-        c, s = math.cos(h), math.sin(h)
         t = np.linspace(0.0, 1.0, 16)[:, None]
-        world = np.array([x, y]) + t * np.array([goal.x - x, goal.y - y])
-        rel = world - np.array([x, y])
-        robot = np.c_[c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]]
-        pixels = view.ground.to_pixels(robot)
+        world = np.array([x, y, 0.0]) + t * np.array([goal.x - x, goal.y - y, 0.0])
+        pixels = view.ground.to_pixels(Pose(x, y, h).to_robot(world)[:, :2])
         return np.round(pixels[np.isfinite(pixels).all(axis=1)], 1).tolist()
 
     def state_for(self, client: Client | None) -> dict[str, Any]:
