@@ -49,7 +49,7 @@ class Service:
             self.pairer,
             self.bus,
             self._from_worker,
-            output_max=(settings.output_max_width, settings.output_max_height),
+            output_max=settings.output_max,
             process_width=settings.process_width,
             latency_probe=settings.latency_probe,
             notice=lambda: self.alignment.notice if self.alignment.current is None else None,

@@ -321,6 +321,11 @@ class Settings(BaseSettings):
         return {"ff": parse_camera_uri(self.ff), "df": parse_camera_uri(self.df)}
 
     @property
+    def output_max(self) -> tuple[int, int]:
+        """(width, height) the FDF video is scaled down to fit."""
+        return self.output_max_width, self.output_max_height
+
+    @property
     def demo(self) -> bool:
         return any(spec.kind == "demo" for spec in self.cameras.values())
 

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 from ..settings import Settings
@@ -47,10 +48,6 @@ class Teleop:
         self._model: Any = None
         self._task: asyncio.Task | None = None
 
-    @property
-    def output_max(self) -> tuple[int, int]:
-        return self.settings.output_max_width, self.settings.output_max_height
-
     async def start(self) -> None:
         await self.hub.start()
         self._task = asyncio.get_running_loop().create_task(self._follow_model())
@@ -77,28 +74,26 @@ class Teleop:
     def _load_view(self, info: dict[str, Any]) -> None:
         import stitching
 
+        model_id = str(info["id"])
         self._model = stitching.AlignmentModel.load(info["path"])
-        self._set_view(self._ground_for(self._model, str(info["id"])), str(info["id"]))
+        view = VideoView.from_model(self._model, self.settings.output_max, None, model_id)
+        self.hub.view = replace(view, ground=self._ground_for(self._model, view))
 
-    def _set_view(self, ground: GroundPlane | None, model_id: str) -> None:
-        self.hub.view = VideoView.from_model(self._model, self.output_max, ground, model_id)
-
-    def _ground_for(self, model: Any, model_id: str) -> GroundPlane | None:
+    def _ground_for(self, model: Any, view: VideoView) -> GroundPlane | None:
         self.ground_error = None
         try:
             saved = GroundPlane.load(self.settings.state_dir)
         except GroundError as exc:
             self.ground_error = str(exc)
             saved = None
-        view = VideoView.from_model(model, self.output_max, None, model_id)
-        if saved is not None and saved.anchors and saved.model_id != model_id:
+        if saved is not None and saved.anchors and saved.model_id != view.model_id:
             # A realignment moved the canvas: the same camera pixels, the same floor points.
-            moved = refitted(saved, model, view.size, model_id)
+            moved = refitted(saved, model, view.size, view.model_id or "")
             if moved is None:
                 self.ground_error = "the ground plane's points left the video: set it again"
             else:
                 moved.save(self.settings.state_dir)
-                log.info("control: ground plane carried over to model %s", model_id)
+                log.info("control: ground plane carried over to model %s", view.model_id)
             saved = moved
         if saved is not None:
             return saved
@@ -115,7 +110,7 @@ class Teleop:
         plane.save(self.settings.state_dir)
         self.ground_error = None
         if view is not None:
-            self._set_view(plane, view.model_id or "")
+            self.hub.view = replace(view, ground=plane)
         return plane
 
     @property
