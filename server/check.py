@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from .settings import CameraSpec, Settings, shown_uri
+from .settings import CameraSpec, Settings
 
 #: Extra seconds allowed past a camera's own open and read timeouts before it is given up.
 GRACE_S = 5.0
@@ -32,7 +32,7 @@ class CameraCheck:
     """What opening one camera found."""
 
     name: str
-    uri: str
+    spec: CameraSpec
     ok: bool = False
     error: str | None = None
     size: tuple[int, int] | None = None
@@ -41,9 +41,9 @@ class CameraCheck:
     seconds: float = 0.0
 
     def line(self) -> str:
-        head = f"{self.name} ({shown_uri(self.uri)})"
+        head = f"{self.name} ({self.spec.shown})"
         if not self.ok:  # FFmpeg's reasons quote the URL, password and all
-            return f"{head}: failed: {str(self.error).replace(self.uri, shown_uri(self.uri))}"
+            return f"{head}: failed: {self.spec.hide(str(self.error))}"
         parts = [f"{self.size[0]}x{self.size[1]}" if self.size else "size unknown"]
         parts.append(f"{self.fps:g} fps" if self.fps else "fps unknown")
         if self.detail:
@@ -55,7 +55,7 @@ def probe_pyav(name: str, spec: CameraSpec, settings: Settings) -> CameraCheck:
     """Open a V4L2 device, RTSP stream or file as the service does and decode one frame."""
     from .sources import CameraFeed, PyAVSource, describe_error
 
-    result = CameraCheck(name, spec.uri)
+    result = CameraCheck(name, spec)
     source = PyAVSource(CameraFeed(name, spec), settings)  # never started: only its open()
     t0 = time.monotonic()
     try:
@@ -93,12 +93,12 @@ def probe_demo(names: list[str], rig: str, settings: Settings) -> list[CameraChe
     finally:
         renderer.close()
     views = {"ff": ff, "df": df}
-    uri = CameraSpec("demo", rig).uri
+    spec = CameraSpec("demo", rig)
     detail = f"demo rig {renderer.rig}"
     return [
         CameraCheck(
             n,
-            uri,
+            spec,
             True,
             size=(views[n].shape[1], views[n].shape[0]),
             fps=settings.fps,
@@ -156,7 +156,7 @@ def check_cameras(settings: Settings) -> list[CameraCheck]:
         found, error, seconds = _run_with_timeout(fn, timeout)
         with lock:
             for i, name in enumerate(names):
-                check = found[i] if found else CameraCheck(name, specs[name].uri, error=error)
+                check = found[i] if found else CameraCheck(name, specs[name], error=error)
                 check.seconds = seconds
                 results[name] = check
 
@@ -186,14 +186,14 @@ def run_check(settings: Settings, config_file: str | None = None, out: TextIO | 
     """Print the findings; 0 if the service can run with these settings and cameras, else 1."""
     out = out or sys.stdout
     source = f"config file {config_file} + environment" if config_file else "environment"
-    cams = f"FF {shown_uri(settings.ff)}, DF {shown_uri(settings.df)}"
+    cams = f"FF {settings.cameras['ff'].shown}, DF {settings.cameras['df'].shown}"
     print(f"settings: ok ({source}; {cams})", file=out, flush=True)
     problems: list[str] = []
 
     for check in check_cameras(settings):
         print(f"camera {check.line()}", file=out, flush=True)
         if not check.ok:
-            problems.append(f"camera {check.name} ({shown_uri(check.uri)}) failed")
+            problems.append(f"camera {check.name} ({check.spec.shown}) failed")
 
     why = writable_dir(settings.state_dir)
     print(f"state dir {settings.state_dir}: {why or 'writable'}", file=out)
