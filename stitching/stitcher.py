@@ -117,6 +117,10 @@ REMAP_BAND_ROWS = 8
 REMAP_MIN_GAP_PX = 24
 
 
+def _width(spans: list[tuple[int, int]]) -> int:
+    return sum(x1 - x0 for x0, x1 in spans)
+
+
 def cover(
     mask: np.ndarray,
     overhead_px: int,
@@ -128,7 +132,7 @@ def cover(
     ``band_rows`` rows is cut into column spans at gaps of ``min_gap_px`` or more, and a
     band joins the rectangles above it when it has as many spans and widening them wastes
     fewer pixels than a rectangle costs."""
-    h, w = mask.shape
+    h = mask.shape[0]
     groups: list[list] = []  # [y0, y1, [(x0, x1), ...]]
     for y0 in range(0, h, band_rows):
         y1 = min(h, y0 + band_rows)
@@ -146,12 +150,10 @@ def cover(
                 (min(a0, b0), max(a1, b1))
                 for (a0, a1), (b0, b1) in zip(last[2], spans, strict=True)
             ]
-            grown = sum(
-                (u1 - u0) - (a1 - a0) for (u0, u1), (a0, a1) in zip(union, last[2], strict=True)
+            wide = _width(union)
+            waste = (wide - _width(last[2])) * (last[1] - last[0]) + (wide - _width(spans)) * (
+                y1 - y0
             )
-            waste = grown * (last[1] - last[0]) + sum(
-                (u1 - u0) - (b1 - b0) for (u0, u1), (b0, b1) in zip(union, spans, strict=True)
-            ) * (y1 - y0)
             if waste < overhead_px * len(spans):
                 last[1], last[2] = y1, union
                 continue
