@@ -212,11 +212,13 @@ class Stitcher:
         self._shape = (Hi, Wi)
         self._tables = {n: self._internal_table(tabs[n], (H, W)) for n in tabs}
         # OpenCV's remap is ~40 % slower on pixels that read outside the image (the -8 of
-        # the model's tables); those read pixel (0, 0) instead and are fixed afterwards.
-        self._tables = {
-            n: self._in_range(self._tables[n], self._ffm if n == "ff" else self._dfm)
-            for n in self._tables
-        }
+        # the model's tables). FF's read pixel (0, 0) instead and are blanked afterwards; DF
+        # is remapped from a copy with two black rows below it (the gain stage writes that
+        # copy anyway), and its pixels that show nothing read those rows: black, for free.
+        dw, dh = self._sizes["df"]
+        self._df_source = np.zeros((dh + 2, dw, 3), np.uint8)
+        self._tables["ff"] = self._in_range(self._tables["ff"], self._ffm, (0, 0))
+        self._tables["df"] = self._in_range(self._tables["df"], self._dfm, (0, dh))
 
         # FF: a pure integer translation is copied, an affine map (FF scaled to the video,
         # or a transposed layout) warped by warpAffine (~4x faster than remap), else remapped.
@@ -228,8 +230,6 @@ class Stitcher:
         self._ff_zeros = None if self._ff_offset else np.zeros_like(self._ff_buf)
 
         self._out = np.zeros((Hi, Wi, 3), np.uint8)
-        dw, dh = self._sizes["df"]
-        self._df_gain_buf = np.empty((dh, dw, 3), np.uint8)  # DF after gain, reused
         V = self._ffm & self._dfm
         self._overlap = V
         self._has_overlap = bool(V.any())
@@ -243,7 +243,6 @@ class Stitcher:
         self._ffm8 = self._ffm.view(np.uint8)
         self._ff_only8 = (self._ffm & ~self._dfm).view(np.uint8)
         dx0, dy0, dx1, dy1 = self._tables["df"][0]
-        self._df_blank8 = np.ascontiguousarray(neither[dy0:dy1, dx0:dx1]).view(np.uint8)
         # DF is remapped only where it shows (its ROI also spans FF-only and empty canvas).
         _, dm1, dm2 = self._tables["df"]
         Od = self._out[dy0:dy1, dx0:dx1]
@@ -251,7 +250,6 @@ class Stitcher:
             (dm1[a:b, c:d], dm2[a:b, c:d], Od[a:b, c:d])
             for a, b, c, d in cover(self._dfm[dy0:dy1, dx0:dx1], REMAP_TILE_OVERHEAD_PX)
         ]
-        self._df_zeros = np.zeros((dy1 - dy0, dx1 - dx0, 3), np.uint8)
         # Pixels of FF's remap buffer that show nothing (only when FF is remapped).
         self._ff_blank8 = np.ascontiguousarray(~self._ffm[fy0:fy1, fx0:fx1]).view(np.uint8)
 
@@ -284,12 +282,13 @@ class Stitcher:
         return (x0, y0, x1, y1), np.ascontiguousarray(map1), np.ascontiguousarray(map2)
 
     @staticmethod
-    def _in_range(table, mask_full):
+    def _in_range(table, mask_full, blank: tuple[int, int]):
+        """The table with the pixels outside ``mask_full`` reading image pixel ``blank``."""
         (x0, y0, x1, y1), map1, map2 = table
         mask = mask_full[y0:y1, x0:x1]
         map1 = map1.copy()
         map2 = map2.copy()
-        map1[~mask] = 0
+        map1[~mask] = blank
         map2[~mask] = 0
         return (x0, y0, x1, y1), map1, map2
 
@@ -464,17 +463,18 @@ class Stitcher:
         clock = time.perf_counter
         t0 = clock()
         buf = self._out
+        source = self._df_source
+        image = source[: df.shape[0]]
         if self.compensator is not None and self._samples is not None:
             self.compensator.update(
                 ff.reshape(-1, 3)[self._samples["ff"]], df.reshape(-1, 3)[self._samples["df"]]
             )
-            df = self.compensator.apply(df, out=self._df_gain_buf)
+            df = self.compensator.apply(df, out=image)
+        if df is not image:
+            np.copyto(image, df)
         t1 = clock()
-        (dx0, dy0, dx1, dy1), _, _ = self._tables["df"]
-        Od = buf[dy0:dy1, dx0:dx1]
         for m1, m2, dst in self._df_tiles:
-            cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
-        cv2.copyTo(self._df_zeros, self._df_blank8, Od)
+            cv2.remap(source, m1, m2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
         F = self._warp_ff(ff)
         t2 = clock()
         nb = self._find_seam(F, buf)
