@@ -40,7 +40,7 @@ WORKDIR /var/lib/telestitch
 # --network host on a LAN, or give the operators a TURN server (README: "WebRTC networking").
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request as u; u.urlopen('http://127.0.0.1:%s/api/health' % os.environ.get('TELESTITCH_PORT', '8080'), timeout=4)"]
+    CMD ["telestitch", "health"]
 
 # Any telestitch command: `serve` (the demo when no camera is configured), `serve --check`,
 # `align`, `stitch`, `bench`.

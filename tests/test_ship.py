@@ -22,6 +22,8 @@ import yaml
 from pydantic import Field
 
 from server import config_reference
+from server import health as health_command
+from server.cli import build_parser
 from server.settings import Settings, load_settings
 
 from .server.conftest import write_video
@@ -212,15 +214,14 @@ def test_dockerfile_ships_the_service():
     assert user.isdigit() and user != "0", "numeric and without a group: keeps supplementary groups"
     assert first["EXPOSE"] == "8080"
     health = first["HEALTHCHECK"]
-    assert "/api/health" in health and "urllib" in health and "curl" not in health
+    # `telestitch health` finds the port as `serve` does (variables, config file): a check
+    # hard-wired to TELESTITCH_PORT would call a service on another port unhealthy.
+    assert json.loads(health.split("CMD", 1)[1].strip()) == ["telestitch", "health"]
+    assert build_parser().parse_args(["health"]).func is health_command.run
     assert "TELESTITCH_STATE_DIR=/var/lib/telestitch" in first["ENV"]
     assert json.loads(first["VOLUME"]) == ["/var/lib/telestitch"]
     assert json.loads(first["ENTRYPOINT"]) == ["telestitch"]
     assert json.loads(first["CMD"]) == ["serve"]
-    # The health check's Python runs as written (it raises when the service is not there).
-    code = json.loads(health.split("CMD", 1)[1].strip())
-    assert code[:2] == ["python", "-c"]
-    compile(code[2], "<healthcheck>", "exec")
 
 
 def test_dockerignore_leaves_out_all_but_the_package():

@@ -5,6 +5,7 @@ busy, failed keeping the old model), malformed offers, and a camera that never o
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 
@@ -14,9 +15,10 @@ import numpy as np
 import pytest
 
 import stitching
+from server import cli
 from stitching.images import fit_size
 
-from .harness import ServerProcess, aligned, file_server, wait_for
+from .harness import ServerProcess, aligned, file_server, free_port, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +67,27 @@ def test_health_metrics_snapshot_docs_and_page(server):
     page = c.get("/")
     assert page.status_code == 200 and "<video" in page.text
     assert c.get("/js/stream.js").status_code == 200
+
+
+def test_health_command_finds_the_service_as_serve_does(server, tmp_path, monkeypatch, capsys):
+    """`telestitch health` (Docker's HEALTHCHECK) on the running service: the port from the
+    environment, then from a config file; a port with no service is unhealthy."""
+    for name in [k for k in os.environ if k.startswith("TELESTITCH_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("TELESTITCH_PORT", str(server.port))
+    assert cli.main(["health"]) == 0
+    assert capsys.readouterr().out.strip() == f"ok: {server.url}/api/health"
+    monkeypatch.delenv("TELESTITCH_PORT")
+    config = tmp_path / "telestitch.toml"
+    config.write_text(f"port = {server.port}\n")
+    monkeypatch.setenv("TELESTITCH_CONFIG", str(config))
+    assert cli.main(["health"]) == 0
+    closed = free_port()
+    assert cli.main(["health", "--port", str(closed)]) == 1
+    assert f"cannot reach http://127.0.0.1:{closed}/api/health" in capsys.readouterr().out
+    config.write_text("port = 'eighty'\n")
+    assert cli.main(["health"]) == 2
+    assert "port" in capsys.readouterr().err
 
 
 def test_realign_runs_beside_the_stream(server):

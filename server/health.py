@@ -1,0 +1,71 @@
+"""``telestitch health [--config FILE] [--port PORT] [--url URL]``: ask a running service
+whether it is producing frames (``GET /api/health``); exit 0 if it is, 1 if it is not or
+cannot be reached, 2 for a wrong setting.
+
+Docker's HEALTHCHECK runs it, so it finds the service the way ``serve`` does: from the
+``TELESTITCH_*`` variables and the config file (``TELESTITCH_CONFIG`` or ``--config``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import httpx
+
+from .settings import SettingsError, load_settings
+
+#: Addresses a service listening on every interface is reached at from the same machine.
+LOOPBACK = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}
+
+
+def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "health",
+        help="check that a running service produces frames (exit 0) or not (exit 1)",
+        description="GET /api/health of a running service. Without --url the address comes "
+        "from the same settings as `telestitch serve` (TELESTITCH_* variables, config file).",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML or JSON settings file")
+    p.add_argument("--port", type=int, help="HTTP port (default: the settings' port)")
+    p.add_argument("--url", help="the service's base URL, e.g. http://robot:8080")
+    p.add_argument(
+        "--timeout", type=float, default=4.0, metavar="S", help="seconds to wait (default 4)"
+    )
+    p.set_defaults(func=run)
+    return p
+
+
+def service_url(host: str, port: int) -> str:
+    """The base URL that reaches a service bound to ``host``:``port`` from this machine."""
+    host = LOOPBACK.get(host, host)
+    if ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{port}"
+
+
+def run(args: argparse.Namespace) -> int:
+    url = args.url
+    if url is None:
+        try:
+            settings = load_settings(args.config, port=args.port)
+        except SettingsError as exc:
+            print(f"telestitch health: {exc}", file=sys.stderr)
+            return 2
+        url = service_url(settings.host, settings.port)
+    url = url.rstrip("/") + "/api/health"
+    try:
+        r = httpx.get(url, timeout=args.timeout)
+    except httpx.HTTPError as exc:
+        print(f"telestitch health: cannot reach {url}: {exc or type(exc).__name__}")
+        return 1
+    try:
+        body = r.json()
+    except ValueError:
+        body = {}
+    if r.status_code == 200 and body.get("ok"):
+        print(f"ok: {url}")
+        return 0
+    problems = "; ".join(body.get("problems") or []) or f"HTTP {r.status_code}"
+    print(f"unhealthy: {url}: {problems}")
+    return 1
