@@ -212,6 +212,12 @@ class Settings(BaseSettings):
     max_bitrate: int = Field(
         6_000_000, ge=100_000, le=50_000_000, description="Largest video bitrate (bit/s)"
     )
+    zero_playout_delay: bool = Field(
+        True,
+        description="Ask the browser to show each frame as soon as it is decoded (RTP "
+        "playout-delay extension, min = max = 0: no jitter buffer, ~20-30 ms less latency); "
+        "false leaves the browser's adaptive jitter buffer, smoother on a lossy network",
+    )
     ice_servers: list[IceServer] = Field(
         [], description='STUN/TURN servers for remote operators, e.g. [{"urls": "stun:HOST:3478"}]'
     )
