@@ -9,9 +9,10 @@ Docker's HEALTHCHECK runs it, so it finds the service the way ``serve`` does: fr
 from __future__ import annotations
 
 import argparse
+import json
 import sys
-
-import httpx
+import urllib.error
+import urllib.request
 
 from .settings import SettingsError, load_settings
 
@@ -54,18 +55,25 @@ def run(args: argparse.Namespace) -> int:
             return 2
         url = service_url(settings.host, settings.port)
     url = url.rstrip("/") + "/api/health"
+    # The standard library's client: the image installs no HTTP client for the service.
     try:
-        r = httpx.get(url, timeout=args.timeout)
-    except httpx.HTTPError as exc:
-        print(f"telestitch health: cannot reach {url}: {exc or type(exc).__name__}")
+        with urllib.request.urlopen(url, timeout=args.timeout) as r:
+            status, raw = r.status, r.read()
+    except urllib.error.HTTPError as exc:  # 503: the body says why
+        status, raw = exc.code, exc.read()
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", None) or exc
+        print(f"telestitch health: cannot reach {url}: {reason}")
         return 1
     try:
-        body = r.json()
+        body = json.loads(raw)
     except ValueError:
         body = {}
-    if r.status_code == 200 and body.get("ok"):
+    if not isinstance(body, dict):
+        body = {}
+    if status == 200 and body.get("ok"):
         print(f"ok: {url}")
         return 0
-    problems = "; ".join(body.get("problems") or []) or f"HTTP {r.status_code}"
+    problems = "; ".join(body.get("problems") or []) or f"HTTP {status}"
     print(f"unhealthy: {url}: {problems}")
     return 1

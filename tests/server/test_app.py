@@ -4,10 +4,12 @@ busy, failed keeping the old model), malformed offers, and a camera that never o
 
 from __future__ import annotations
 
+import http.server
 import json
 import os
 import re
 import shutil
+import threading
 
 import av
 import cv2
@@ -88,6 +90,33 @@ def test_health_command_finds_the_service_as_serve_does(server, tmp_path, monkey
     config.write_text("port = 'eighty'\n")
     assert cli.main(["health"]) == 2
     assert "port" in capsys.readouterr().err
+
+
+def test_health_command_says_why_a_service_is_unhealthy(capsys):
+    """The 503 of /api/health, from a local HTTP server answering as an unhealthy service
+    would (a real one is hard to keep unhealthy: its worker is restarted at once)."""
+
+    class Unhealthy(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - the http.server API
+            body = json.dumps({"ok": False, "problems": ["no frame for 7.0 s"]}).encode()
+            self.send_response(503)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    httpd = http.server.HTTPServer(("127.0.0.1", 0), Unhealthy)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{httpd.server_port}"
+        assert cli.main(["health", "--url", url]) == 1
+    finally:
+        httpd.shutdown()
+    assert capsys.readouterr().out.strip() == f"unhealthy: {url}/api/health: no frame for 7.0 s"
 
 
 def test_realign_runs_beside_the_stream(server):

@@ -91,7 +91,12 @@ def test_stitches_like_the_library(client, carpark_model_file, carpark):
     model = stitching.AlignmentModel.load(carpark_model_file)
     w, h = model.canvas_size
     assert frame.model_id == "m1" and frame.size == fit_size((w, h), (1280, 1280))
-    expected = stitching.Stitcher(model).stitch(*carpark)[: frame.size[1], : frame.size[0]]
+    # The worker stitches straight at the video's size (even, for I420): the library's frame
+    # of the same model scaled to it (a one-row-shorter canvas shifts edges by up to 1 px,
+    # 4.5 grey levels mean: too much to compare with).
+    if frame.size != (w, h):
+        model = model.scaled_to(frame.size)
+    expected = stitching.Stitcher(model).stitch(*carpark)
     got = frame.bgr()
     # Through I420 (4:2:0 chroma) the frame is the library's stitched frame.
     diff = np.abs(got.astype(int) - expected.astype(int)).mean()
