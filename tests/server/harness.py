@@ -115,6 +115,35 @@ class ServerProcess:
             self._log.close()
 
 
+@contextlib.contextmanager
+def playing_page(server: ServerProcess, frames: int) -> Iterator[Any]:
+    """``server`` started and healthy, and a headless Chromium page on its ``/`` that has
+    shown more than ``frames`` frames; the browser closed and the server stopped after."""
+    require(CHROMIUM, "chromium")
+    from playwright.sync_api import sync_playwright
+
+    server.start()
+    try:
+        server.wait_healthy()
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
+            )
+            try:
+                page = browser.new_page()
+                page.goto(server.url + "/")
+                wait_for(
+                    lambda: page.evaluate("window.telestitch.stream.frames") > frames,
+                    60,
+                    f"{frames} frames in the browser",
+                )
+                yield page
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+
+
 def file_server(directory: Path, videos: dict[str, Path], **settings: Any) -> ServerProcess:
     """The service on two looping clips (``videos["ff"]``, ``videos["df"]``), its state and
     log in ``directory``."""

@@ -9,7 +9,15 @@ import time
 
 import pytest
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, file_server, require, wait_for
+from .harness import (
+    CHROMIUM,
+    CHROMIUM_FLAGS,
+    ServerProcess,
+    file_server,
+    playing_page,
+    require,
+    wait_for,
+)
 
 MIN_FPS = 25.0
 SECONDS = 10.0
@@ -94,30 +102,13 @@ def test_demo_plays_at_25_fps_in_two_pages(demo_server):
 
 def test_h264_plays_too(tmp_path, carpark_videos):
     """With H.264 as the only codec offered, Chromium negotiates and decodes it."""
-    require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
-
-    server = file_server(tmp_path, carpark_videos, codecs='["H264"]').start()
-    try:
-        server.wait_healthy()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
-            )
-            try:
-                page = browser.new_page()
-                page.goto(server.url + "/")
-                wait_for(lambda: _frames(page) > 30, 60, "H.264 frames in the browser")
-                codec = page.evaluate(
-                    """async () => {
-                        const stats = await window.telestitch.stream.pc.getStats();
-                        let mime = null;
-                        stats.forEach((r) => { if (r.type === 'codec') mime = r.mimeType; });
-                        return mime;
-                    }"""
-                )
-            finally:
-                browser.close()
-    finally:
-        server.stop()
+    with playing_page(file_server(tmp_path, carpark_videos, codecs='["H264"]'), 30) as page:
+        codec = page.evaluate(
+            """async () => {
+                const stats = await window.telestitch.stream.pc.getStats();
+                let mime = null;
+                stats.forEach((r) => { if (r.type === 'codec') mime = r.mimeType; });
+                return mime;
+            }"""
+        )
     assert codec == "video/H264"

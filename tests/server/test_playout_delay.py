@@ -11,7 +11,7 @@ from aiortc.rtp import HeaderExtensions, unpack_header_extensions
 
 from server.webrtc import PLAYOUT_DELAY_URI, ZERO_PLAYOUT_DELAY, PlayoutDelayMap
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, file_server, require, wait_for
+from .harness import file_server, playing_page, wait_for
 
 MID_URI = "urn:ietf:params:rtp-hdrext:sdes:mid"
 
@@ -57,36 +57,15 @@ def test_chromium_renders_at_once_with_zero_playout_delay(tmp_path, carpark_vide
     """Real Chromium: with the setting on, the extension is negotiated and the frames spend
     under 8 ms per frame in the jitter buffer (without it: 19-30 ms measured here); off, it is
     not negotiated."""
-    require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
-
     settings = {} if zero else {"zero_playout_delay": "false"}
-    server = file_server(tmp_path, carpark_videos, **settings).start()
-    try:
-        server.wait_healthy()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
-            )
-            try:
-                page = browser.new_page()
-                page.goto(server.url + "/")
-                wait_for(
-                    lambda: page.evaluate("window.telestitch.stream.frames") > 60,
-                    60,
-                    "frames in the browser",
-                )
-                first = page.evaluate(JITTER_JS)
-                wait_for(
-                    lambda: page.evaluate(JITTER_JS)["frames"] - first["frames"] > 90,
-                    30,
-                    "90 more frames",
-                )
-                last = page.evaluate(JITTER_JS)
-            finally:
-                browser.close()
-    finally:
-        server.stop()
+    with playing_page(file_server(tmp_path, carpark_videos, **settings), 60) as page:
+        first = page.evaluate(JITTER_JS)
+        wait_for(
+            lambda: page.evaluate(JITTER_JS)["frames"] - first["frames"] > 90,
+            30,
+            "90 more frames",
+        )
+        last = page.evaluate(JITTER_JS)
     per_frame_ms = 1000 * (last["delay"] - first["delay"]) / (last["frames"] - first["frames"])
     print(f"zero playout delay {zero}: {per_frame_ms:.1f} ms per frame in the jitter buffer")
     assert (PLAYOUT_DELAY_URI in last["uris"]) == zero, last["uris"]
