@@ -3,7 +3,9 @@ on the first good frame pair; realignment jobs that run beside the stream (the o
 until the new one is built and checked by the worker; a failed one keeps the old model and says
 why; a good one is saved).
 
-``stitching.align`` runs in a process of its own (niced), never on the event loop.
+``stitching.align`` runs in a process of its own, never on the event loop, at the stream's own
+priority: niced to 5 it took 2.5-4.5 s beside a 1280x720 stream on two cores and the stream
+fell to 23-29 fps for longer; unniced 1.9-2.1 s, the stream at 27-29 fps (``bench serve``).
 """
 
 from __future__ import annotations
@@ -49,13 +51,8 @@ def process_size(size: tuple[int, int], width: int) -> tuple[int, int]:
     return width, max(2, int(round(h * width / w / 2)) * 2)
 
 
-def _nice() -> None:
-    with contextlib.suppress(OSError):
-        os.nice(5)  # behind the stream, yet not starved on a busy machine
-
-
 class AlignProcess:
-    """``stitching.align`` in a process of its own (niced, daemonic: it ends with the
+    """``stitching.align`` in a process of its own (daemonic: it ends with the
     service), started ahead of the first job so that a realignment does not wait for Python
     to start and import OpenCV; restarted if it dies. ``run`` blocks: call it in a thread."""
 
@@ -109,7 +106,6 @@ class AlignProcess:
 
 def _align_main(conn: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
-    _nice()
     import stitching  # noqa: F401 - imported ahead of the first job
 
     while True:
