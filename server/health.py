@@ -14,10 +14,8 @@ import sys
 import urllib.error
 import urllib.request
 
+from .serve import urls
 from .settings import SettingsError, load_settings
-
-#: Addresses a service listening on every interface is reached at from the same machine.
-LOOPBACK = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -37,14 +35,6 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-def service_url(host: str, port: int) -> str:
-    """The base URL that reaches a service bound to ``host``:``port`` from this machine."""
-    host = LOOPBACK.get(host, host)
-    if ":" in host:
-        host = f"[{host}]"
-    return f"http://{host}:{port}"
-
-
 def run(args: argparse.Namespace) -> int:
     url = args.url
     if url is None:
@@ -53,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         except SettingsError as exc:
             print(f"telestitch health: {exc}", file=sys.stderr)
             return 2
-        url = service_url(settings.host, settings.port)
+        url = urls(settings)[0]  # this machine's address of it, as `serve` prints it
     url = url.rstrip("/") + "/api/health"
     # The standard library's client: the image installs no HTTP client for the service.
     try:
