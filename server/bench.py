@@ -79,6 +79,9 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--jitter-ms", type=float, default=0.0, help="the page's jitter buffer target (ms)"
     )
+    p.add_argument(
+        "--codec", choices=("VP8", "H264"), default="VP8", help="the one video codec offered"
+    )
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=run)
     return p
@@ -205,7 +208,7 @@ def _free_port() -> int:
 
 
 class Service:
-    def __init__(self, work: Path, clips: dict[str, Path], fps: int) -> None:
+    def __init__(self, work: Path, clips: dict[str, Path], fps: int, codec: str) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         state = work / "state"
@@ -217,6 +220,7 @@ class Service:
             TELESTITCH_FF=f"file:{clips['ff']}",
             TELESTITCH_DF=f"file:{clips['df']}",
             TELESTITCH_FPS=str(fps),
+            TELESTITCH_CODECS=json.dumps([codec]),
             TELESTITCH_STATE_DIR=str(state),
             TELESTITCH_LATENCY_PROBE="1",
             TELESTITCH_ICE_HOST_ADDRESSES='["127.0.0.1"]',
@@ -289,8 +293,13 @@ def run(args: argparse.Namespace) -> int:
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     clips = make_clips(work, (w, h), args.fps)
-    service = Service(work, clips, args.fps)
-    results: dict[str, Any] = {"size": [w, h], "fps_in": args.fps, "cores": os.cpu_count()}
+    service = Service(work, clips, args.fps, args.codec)
+    results: dict[str, Any] = {
+        "size": [w, h],
+        "fps_in": args.fps,
+        "codec": args.codec,
+        "cores": os.cpu_count(),
+    }
     try:
         service.wait(lambda: service.http.get("/api/health").status_code == 200, 120, "health")
         service.wait(lambda: service.get("/api/status")["model"], 120, "the initial alignment")
@@ -465,7 +474,7 @@ def _report(r: dict[str, Any]) -> None:
         f"\nbench serve: {r['size'][0]}x{r['size'][1]} cameras at {r['fps_in']} fps, "
         f"one Chromium viewer, {r['cores']} cores, {r['seconds']} s measured"
     )
-    p(f"  FDF video              {r['output_size'][0]}x{r['output_size'][1]}")
+    p(f"  FDF video              {r['output_size'][0]}x{r['output_size'][1]} {r['codec']}")
     out = r["fps_outside_realign"]
     mean_out = sum(out) / len(out) if out else 0.0
     ok = bool(out) and mean_out >= SUSTAINED_MEAN and min(out) >= SUSTAINED_MIN_SECOND

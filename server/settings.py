@@ -212,6 +212,13 @@ class Settings(BaseSettings):
     max_bitrate: int = Field(
         6_000_000, ge=100_000, le=50_000_000, description="Largest video bitrate (bit/s)"
     )
+    h264_preset: Literal[
+        "ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"
+    ] = Field(
+        "superfast",
+        description="x264 preset of the H.264 encoder, one per viewer that chose H.264 "
+        "(CPU per 608x720 frame here: superfast 4.4 ms, veryfast 6.5, medium 20; VP8 5)",
+    )
     zero_playout_delay: bool = Field(
         True,
         description="Ask the browser to show each frame as soon as it is decoded (RTP "

@@ -38,6 +38,7 @@ from aiortc import (
 from aiortc.contrib.media import MediaRelay
 from aiortc.rtcrtpparameters import RTCRtpHeaderExtensionParameters
 
+from . import encoders
 from .settings import Settings
 from .worker import OutputFrame
 
@@ -191,16 +192,6 @@ def _patch_host_addresses(addresses: list[str]) -> None:
     aioice.ice.get_host_addresses = get_host_addresses
 
 
-def _set_bitrates(start: int, maximum: int) -> None:
-    """aiortc keeps its encoders' bitrates as module constants: set them from the settings."""
-    from aiortc.codecs import h264, vpx
-
-    for module in (vpx, h264):
-        module.DEFAULT_BITRATE = start
-        module.MAX_BITRATE = maximum
-        module.MIN_BITRATE = min(module.MIN_BITRATE, start)
-
-
 async def _last_report(pc: RTCPeerConnection) -> float:
     """When the browser last sent an RTCP receiver report (0 if never)."""
     last = 0.0
@@ -230,7 +221,7 @@ class WebRTCServer:
         self.viewers: dict[str, Viewer] = {}
         self._watchdog: asyncio.Task | None = None
         _patch_host_addresses(settings.ice_host_addresses)
-        _set_bitrates(settings.bitrate, settings.max_bitrate)
+        encoders.configure(settings.bitrate, settings.max_bitrate, settings.h264_preset)
         if settings.zero_playout_delay:
             _answer_with_playout_delay()
 
