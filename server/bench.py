@@ -319,14 +319,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The browser's own counters for the received video (WebRTC inbound-rtp statistics).
+#: The browser's own counters for the received video (WebRTC inbound-rtp statistics): frames,
+#: and the seconds summed over them that frames spent in the jitter buffer, in the decoder,
+#: and from their first packet's arrival to decoded ("processing").
 INBOUND_STATS_JS = """async () => {
   const stream = window.telestitch.stream;
   if (!stream.pc) return null;
   for (const s of (await stream.pc.getStats()).values()) {
     if (s.type === "inbound-rtp" && s.kind === "video") {
       return {received: s.framesReceived, decoded: s.framesDecoded, dropped: s.framesDropped,
-              composited: stream.presentedFrames};
+              composited: stream.presentedFrames, emitted: s.jitterBufferEmittedCount,
+              jitter_s: s.jitterBufferDelay, decode_s: s.totalDecodeTime,
+              processing_s: s.totalProcessingDelay};
     }
   }
   return null;
@@ -407,14 +411,12 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
         "stitch_ms_p95": status1["stitch"]["ms_p95"],
         "pipeline_ms_p50": status1["latency"]["pipeline_ms_p50"],
         "pipeline_ms_p95": status1["latency"]["pipeline_ms_p95"],
+        "pair_skew_ms_p50": status1["latency"]["pair_skew_ms_p50"],
+        "pair_skew_ms_p95": status1["latency"]["pair_skew_ms_p95"],
         "cpu_service_pct": round(sum(used[p] for p in server_pids if p in used) / wall * 100, 1),
         "cpu_browser_pct": round(sum(used[p] for p in browser_pids if p in used) / wall * 100, 1),
         "output_size": status1["output"]["size"],
-        "browser_frames": (
-            {k: round(((inbound1[k] or 0) - (inbound0[k] or 0)) / wall, 2) for k in inbound1}
-            if inbound0 and inbound1
-            else None
-        ),
+        "browser_frames": _browser_frames(inbound0, inbound1, wall),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
     }
     out["cpu_share_pct"] = round((out["cpu_service_pct"] + out["cpu_browser_pct"]) / ncpu, 1)
@@ -435,6 +437,19 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
         out["realign"] = realign
     if args.soak > 0:
         out["soak"] = _soak(args.soak, service, page, server_pids)
+    return out
+
+
+def _browser_frames(before, after, wall: float) -> dict[str, float] | None:
+    """Frames per second by the browser's counters, and ms per frame in its pipeline."""
+    if not before or not after:
+        return None
+    delta = {k: (after[k] or 0) - (before[k] or 0) for k in after}
+    out = {k: round(delta[k] / wall, 2) for k in ("received", "decoded", "dropped", "composited")}
+    per_frame = {"jitter": "emitted", "decode": "decoded", "processing": "decoded"}
+    for k, count in per_frame.items():
+        n = delta[count]
+        out[f"{k}_ms"] = round(1e3 * delta[f"{k}_s"] / n, 2) if n else None
     return out
 
 
@@ -491,6 +506,10 @@ def _report(r: dict[str, Any]) -> None:
             f"{bf['dropped']} dropped before display (WebRTC inbound-rtp), "
             f"{bf.get('composited')} submitted for display (metadata.presentedFrames)"
         )
+        p(
+            f"  browser ms per frame   jitter buffer {bf['jitter_ms']}, decode {bf['decode_ms']}, "
+            f"first packet to decoded {bf['processing_ms']}"
+        )
     p(
         f"  service stitched fps   {r['server_fps']:.1f} (cameras {r['camera_fps']}), "
         f"worker ms p50 {r['stitch_ms_p50']} p95 {r['stitch_ms_p95']}"
@@ -502,7 +521,11 @@ def _report(r: dict[str, Any]) -> None:
             f"{r['latency_samples']} frames  [{_verdict(l95 <= TARGET_P95_MS)} p95 <= "
             f"{TARGET_P95_MS:.0f} ms]"
         )
-    p(f"  capture-to-encoder     p50 {r['pipeline_ms_p50']} ms, p95 {r['pipeline_ms_p95']} ms")
+    p(
+        f"  capture-to-encoder     p50 {r['pipeline_ms_p50']} ms, p95 {r['pipeline_ms_p95']} ms "
+        f"(of which the two cameras' capture skew p50 {r['pair_skew_ms_p50']} ms, "
+        f"p95 {r['pair_skew_ms_p95']} ms)"
+    )
     p(
         f"  CPU                    service {r['cpu_service_pct']}% + browser "
         f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"

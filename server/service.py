@@ -18,7 +18,7 @@ from .pairing import Pairer
 from .settings import Settings
 from .sources import CameraFeed, FrameBus, PoseProvider, Source, make_sources
 from .webrtc import FrameHub, WebRTCServer
-from .worker import OutputFrame, WorkerClient
+from .worker import OutputFrame, WorkerClient, percentiles
 
 log = logging.getLogger(__name__)
 
@@ -137,11 +137,7 @@ class Service:
     def status(self) -> dict[str, Any]:
         w = self.worker.status()
         latest = self.hub.latest
-        ms = sorted(self.pipeline_ms)
-
-        def pct(p: float) -> float | None:
-            return round(ms[min(len(ms) - 1, int(p * len(ms)))], 1) if ms else None
-
+        pipeline_p50, pipeline_p95 = percentiles(self.pipeline_ms, (0.5, 0.95), 1)
         a = self.alignment.status()
         return {
             "uptime_s": round(time.time() - self.started, 1),
@@ -173,7 +169,9 @@ class Service:
             "alignment": {"notice": a["notice"], "job": a["job"]},
             "latency": {
                 "probe": self.settings.latency_probe,
-                "pipeline_ms_p50": pct(0.5),
-                "pipeline_ms_p95": pct(0.95),
+                "pipeline_ms_p50": pipeline_p50,
+                "pipeline_ms_p95": pipeline_p95,
+                "pair_skew_ms_p50": w["pair_skew_ms_p50"],
+                "pair_skew_ms_p95": w["pair_skew_ms_p95"],
             },
         }

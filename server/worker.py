@@ -333,6 +333,12 @@ class OutputFrame:
         return i420_to_bgr(self.i420)
 
 
+def percentiles(values, ps: tuple[float, ...], digits: int) -> list[float | None]:
+    """The ``ps`` quantiles (0-1, nearest rank) of ``values``, rounded; None when empty."""
+    v = sorted(values)
+    return [round(v[min(len(v) - 1, int(p * len(v)))], digits) if v else None for p in ps]
+
+
 @dataclass
 class WorkerStats:
     frames: int = 0
@@ -341,6 +347,9 @@ class WorkerStats:
     last_error: str | None = None
     mode: str = "starting"
     ms: deque = field(default_factory=lambda: deque(maxlen=300))
+    #: Capture-time difference of the two frames of each stitched pair (ms): unsynchronised
+    #: cameras add it to the latency (the pair is as old as its older frame).
+    skew_ms: deque = field(default_factory=lambda: deque(maxlen=300))
     meter: RateMeter = field(default_factory=RateMeter)
 
 
@@ -437,11 +446,8 @@ class WorkerClient:
                 self._conn.send(("crash", {"code": 70}))
 
     def status(self) -> dict[str, Any]:
-        ms = sorted(self.stats.ms)
-
-        def pct(p: float) -> float | None:
-            return round(ms[min(len(ms) - 1, int(p * len(ms)))], 2) if ms else None
-
+        ms_p50, ms_p95 = percentiles(self.stats.ms, (0.5, 0.95), 2)
+        skew_p50, skew_p95 = percentiles(self.stats.skew_ms, (0.5, 0.95), 1)
         return {
             "pid": self.pid,
             "alive": bool(self._proc and self._proc.is_alive()),
@@ -451,8 +457,10 @@ class WorkerClient:
             "last_error": self.stats.last_error,
             "mode": self.stats.mode,
             "fps": round(self.stats.meter.rate(), 2),
-            "ms_p50": pct(0.5),
-            "ms_p95": pct(0.95),
+            "ms_p50": ms_p50,
+            "ms_p95": ms_p95,
+            "pair_skew_ms_p50": skew_p50,
+            "pair_skew_ms_p95": skew_p95,
             "model_id": None if self.model is None else self.model["id"],
         }
 
@@ -543,6 +551,8 @@ class WorkerClient:
         extra = self.notice()
         if extra:
             notice = f"{notice}\n{extra}" if notice else extra
+        if pair.complete:
+            self.stats.skew_ms.append(abs(pair.ff.captured - pair.df.captured) * 1000.0)
         self._seq += 1
         job.update(seq=self._seq, captured=pair.captured, notice=notice, sent=time.monotonic())
         with self._lock:  # the pixels are copied outside the lock; only the pipe is shared

@@ -46,6 +46,11 @@ def test_status(server):
     s = st["stitch"]
     assert s["fps"] > 0 and s["frames"] > 0 and s["worker_alive"]
     assert 0 < s["ms_p50"] <= s["ms_p95"]
+    # The pair is stitched when both cameras have a new frame: then the older one is less
+    # than a frame period older than the newer one.
+    skew = st["latency"]["pair_skew_ms_p50"]
+    assert 0 <= skew <= st["latency"]["pair_skew_ms_p95"]
+    assert skew < 1000.0 / min(st["cameras"][n]["fps"] for n in ("ff", "df"))
     assert st["viewers"] == 0 and st["uptime_s"] > 0
     canvas = tuple(st["model"]["canvas_size"])
     assert st["output"]["size"] == list(fit_size(canvas, (1280, 720)))  # the default limits
