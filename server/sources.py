@@ -1,7 +1,8 @@
 """Camera sources: one reader thread per camera keeps only its newest frame and capture time.
 
 V4L2 devices, RTSP streams and video files are read through PyAV (low-latency options for the
-live ones; files paced in real time and looping); ``demo`` renders the FF and DF views of a
+live ones; files paced in real time on one clock, so that recordings made together play in
+step, and looping); ``demo`` renders the FF and DF views of a
 ground-truth virtual rig (``stitching.scenes``) from a robot pose. A camera that drops is
 reopened with exponential backoff; its state (live / reconnecting / failed: why) and fps are
 published in :meth:`CameraFeed.status`.
@@ -246,9 +247,12 @@ def describe_error(exc: BaseException) -> str:
 class PyAVSource(Source):
     """V4L2, RTSP or a video file through PyAV (FFmpeg)."""
 
-    def __init__(self, feed: CameraFeed, settings: Settings) -> None:
+    def __init__(
+        self, feed: CameraFeed, settings: Settings, clock: PlaybackClock | None = None
+    ) -> None:
         super().__init__([feed], settings)
         self.spec = feed.spec
+        self.clock = clock or PlaybackClock()
 
     def open(self) -> Any:
         import av
@@ -301,11 +305,10 @@ class PyAVSource(Source):
             container.close()
 
     def _play_file(self, container: Any, stream: Any, feed: CameraFeed) -> Iterator[None]:
-        """A file in real time, looping without a gap: at its end it seeks back to the start
-        and its clock runs on by the clip's length."""
+        """A file in real time on the service's playback clock, looping without a gap: at its
+        end it seeks back to the start and its clock runs on by the clip's length."""
         period = 1.0 / float(stream.average_rate or stream.guessed_rate or self.settings.fps)
-        start = time.monotonic()
-        offset = 0.0  # seconds of clip played before this loop
+        offset = self.clock.join(period)  # timeline seconds before this playback's first frame
         while not self.stopping:
             first: float | None = None
             last = 0.0
@@ -318,12 +321,12 @@ class PyAVSource(Source):
                 count += 1
                 image = frame.to_ndarray(format="bgr24")
                 now = time.monotonic()
-                due = start + offset + last
+                due = self.clock.origin() + offset + last
                 if due > now:
                     if self._stop_event.wait(min(due - now, 1.0)):
                         return
-                elif now - due > 0.5:  # too slow to keep up: restart the clock
-                    start, offset = now - last, 0.0
+                elif now - due > PlaybackClock.MAX_LAG_S:  # too slow to keep up
+                    self.clock.hold(now - due)
                 feed.push(image, time.time())
                 yield
                 if self.stopping:
@@ -332,6 +335,40 @@ class PyAVSource(Source):
                 raise RuntimeError(f"{self.spec.target}: no video frames")
             offset += last + period
             container.seek(0)
+
+
+class PlaybackClock:
+    """The one timeline that all file sources of a service play on, so that an FF and a DF
+    clip recorded together are shown together: their frames are pushed within a millisecond
+    of each other, not up to a frame period apart (which would pair frames taken at different
+    moments and add up to a period to the latency). A source too slow to keep up holds the
+    timeline back for every source instead of drifting apart from the others."""
+
+    #: A source this far behind the timeline (s) holds it back.
+    MAX_LAG_S = 0.5
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._origin: float | None = None
+
+    def origin(self) -> float:
+        """The monotonic time of timeline second 0 (the first playback's start)."""
+        with self._lock:
+            if self._origin is None:
+                self._origin = time.monotonic()
+            return self._origin
+
+    def join(self, period: float) -> float:
+        """Timeline second at which a playback starting now shows its first frame: 0 for
+        the sources that open at start (they catch up), else the next tick of ``period``
+        (a file reopened later joins in step)."""
+        behind = time.monotonic() - self.origin()
+        return 0.0 if behind < self.MAX_LAG_S else math.ceil(behind / period) * period
+
+    def hold(self, seconds: float) -> None:
+        with self._lock:
+            if self._origin is not None:
+                self._origin += seconds
 
 
 PoseProvider = Callable[[], tuple[float, float, float]]
@@ -393,11 +430,12 @@ def make_sources(
     feeds = {name: CameraFeed(name, spec, bus) for name, spec in specs.items()}
     sources: list[Source] = []
     demo: dict[str, dict[str, CameraFeed]] = {}
+    clock = PlaybackClock()  # files play in step
     for name, spec in specs.items():
         if spec.kind == "demo":
             demo.setdefault(spec.target, {})[name] = feeds[name]
         else:
-            sources.append(PyAVSource(feeds[name], settings))
+            sources.append(PyAVSource(feeds[name], settings, clock))
     for rig, named in demo.items():
         sources.append(DemoSource(named, settings, rig=rig, pose=pose))
     return feeds, sources

@@ -16,6 +16,7 @@ from server.sources import (
     CameraState,
     DemoSource,
     FrameBus,
+    PlaybackClock,
     PyAVSource,
     Source,
     make_sources,
@@ -50,6 +51,55 @@ def test_file_source_is_paced_and_loops(settings, carpark_videos):
     assert st["size"] == [640, 480] and feed.reconnects == 0
     # Paced in real time: unpaced, a 640x480 clip decodes hundreds of frames per second.
     assert st["frames"] <= 45 + 30 * (elapsed + 1)
+
+
+def _push_times(feed: CameraFeed) -> list[float]:
+    """The capture time of every frame ``feed`` gets from now on."""
+    times: list[float] = []
+    push = feed.push
+
+    def recording(image, captured):
+        times.append(captured)
+        push(image, captured)
+
+    feed.push = recording
+    return times
+
+
+@pytest.mark.parametrize("df_later_s", [0.05, 0.75])
+def test_file_sources_play_in_step(settings, carpark_videos, df_later_s):
+    """FF and DF clips are pushed together, one frame period apart at most by chance without
+    the shared clock: DF starts 1.5 and 22.5 frame periods after FF here. Started soon after
+    FF, DF catches up with it; started later, it joins on FF's next frame tick."""
+    settings = settings.model_copy(
+        update={"ff": f"file:{carpark_videos['ff']}", "df": f"file:{carpark_videos['df']}"}
+    )
+    feeds, sources = make_sources(settings, FrameBus())
+    times = {n: _push_times(feeds[n]) for n in ("ff", "df")}
+    ff_source, df_source = sources
+    ff_source.start()
+    try:
+        wait_for(lambda: len(times["ff"]) >= 2, 30, "FF frames")
+        time.sleep(df_later_s)
+        _run(df_source, lambda: len(times["df"]) >= 40, 30, "DF frames")
+    finally:
+        ff_source.stop()
+        ff_source.join(timeout=10)
+    ff = np.array(times["ff"])
+    df = np.array(times["df"][5:])  # after catching up
+    skew_ms = 1000 * np.abs(df[:, None] - ff[None, :]).min(axis=1)
+    assert np.median(skew_ms) < 4.0, f"DF frames {np.median(skew_ms):.1f} ms from FF's (median)"
+
+
+def test_the_playback_clock_waits_for_a_slow_source():
+    clock = PlaybackClock()
+    origin = clock.origin()
+    assert clock.join(1 / 30) == 0.0 and clock.origin() == origin
+    clock.hold(0.8)  # a source 0.8 s behind: the timeline starts 0.8 s later for every source
+    assert clock.origin() == pytest.approx(origin + 0.8)
+    late = PlaybackClock()
+    late._origin = time.monotonic() - 1.01  # a file reopened 1.01 s after the start
+    assert late.join(0.1) == pytest.approx(1.1)
 
 
 def test_demo_source_renders_both_cameras(settings):
