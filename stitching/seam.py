@@ -11,13 +11,11 @@ from where it steps to column i+1. Its cost is the sum of ``e`` over every pixel
 column 0 it may start at any row. With e >= 0, the fixed point of eq. 10 is exactly the
 cheapest such path (a shortest path never turns back within a column).
 
-Vectorisation: with S the inclusive and S' = S - e the exclusive prefix sums of e down a column,
-and m[k] the best of the three moves into row k, the cost of entering at k and running to j is
-m[k] + S[j] - S'[k] (k <= j) or m[k] + S[k] - S'[j] (k >= j), so
-C[j] = min(S[j] + min_{k<=j}(m[k] - S'[k]), -S'[j] + min_{k>=j}(m[k] + S[k])):
-one top-to-bottom and one bottom-to-top running minimum per column (``np.minimum.accumulate``).
-The argmins are recovered after the loop for all columns at once, so the Python loop does
-nine small ufunc calls per column and the backtracking is pure index chasing.
+Per column the DP takes, for every row k, the best of the three moves from column i-1, then
+one sweep down (paths entering above and running down) and one sweep up (entering below): for
+e >= 0 that is the fixed point of eq. 10. It is a loop over every cell, compiled by numba: in
+numpy the per-column work is too small to pay for ~10 array calls per column (80 columns x
+~100 rows: 0.06 ms compiled, 0.95 ms as the best numpy formulation we had).
 """
 
 from __future__ import annotations
@@ -25,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 #: Cost of a pixel the seam may not use (outside the overlap); e is normalised to mean ~2.
@@ -57,97 +56,80 @@ def path_cost(cost: np.ndarray, entry: np.ndarray, exit_: np.ndarray) -> float:
     return total
 
 
-class EnhancedDP:
-    """The enhanced dynamic programming of eq. 10 for a fixed (rows, cols) grid.
+def _jit(function):
+    """numba's compiled ``function``, cached on disk when there is a writable cache directory
+    (numba refuses to define a cached function without one)."""
+    try:
+        return numba.njit(cache=True, nogil=True)(function)
+    except RuntimeError:
+        return numba.njit(nogil=True)(function)
 
-    Buffers are allocated once; :meth:`solve` runs in O(rows * cols) with one Python
-    iteration per column.
-    """
+
+@_jit
+def _solve(e):
+    """(entry, exit, cost) of the cheapest path through ``e`` (rows, cols), e >= 0. Ties:
+    the straight move from column i-1 first, then the run entering in the row itself."""
+    rows, cols = e.shape
+    C = np.empty((rows, cols))  # cheapest cost of a path leaving column i at row j
+    entry = np.empty((rows, cols), np.int64)  # where that path entered column i
+    came = np.empty((rows, cols), np.int64)  # and the row of column i-1 it came from
+    m = np.zeros(rows)
+    mk = np.full(rows, -1)
+    for i in range(cols):
+        if i:
+            for k in range(rows):
+                best, arg = C[k, i - 1], k
+                if k > 0 and C[k - 1, i - 1] < best:
+                    best, arg = C[k - 1, i - 1], k - 1
+                if k + 1 < rows and C[k + 1, i - 1] < best:
+                    best, arg = C[k + 1, i - 1], k + 1
+                m[k], mk[k] = best, arg
+        for j in range(rows):
+            C[j, i] = m[j] + e[j, i]
+            entry[j, i] = j
+        for j in range(1, rows):  # entering above, running down
+            c = C[j - 1, i] + e[j, i]
+            if c < C[j, i]:
+                C[j, i], entry[j, i] = c, entry[j - 1, i]
+        for j in range(rows - 2, -1, -1):  # entering below, running up
+            c = C[j + 1, i] + e[j, i]
+            if c < C[j, i]:
+                C[j, i], entry[j, i] = c, entry[j + 1, i]
+        for j in range(rows):
+            came[j, i] = mk[entry[j, i]]
+    j = 0
+    for r in range(1, rows):
+        if C[r, cols - 1] < C[j, cols - 1]:
+            j = r
+    total = C[j, cols - 1]
+    entries = np.empty(cols, np.int64)
+    exits = np.empty(cols, np.int64)
+    for i in range(cols - 1, -1, -1):
+        exits[i] = j
+        entries[i] = entry[j, i]
+        j = came[j, i]
+    return entries, exits, total
+
+
+class EnhancedDP:
+    """The enhanced dynamic programming of eq. 10 for a fixed (rows, cols) grid, in
+    O(rows * cols)."""
 
     def __init__(self, shape: tuple[int, int]):
         rows, cols = shape
         if rows < 1 or cols < 1:
             raise ValueError(f"seam grid must be at least 1x1, got {shape}")
         self.shape = (rows, cols)
-        self._e = np.empty((cols, rows))
-        self._S = np.empty((cols, rows))
-        self._Sx = np.empty((cols, rows))
-        self._negSx = np.empty((cols, rows))
-        self._C = np.full((cols, rows + 2), np.inf)  # padded with +inf above and below
-        self._M = np.zeros((cols, rows))
-        self._X = np.empty(rows)
-        self._Y = np.empty(rows)
-        # Per-column views, made once: slicing in the loop would cost as much as the ufuncs.
-        C = self._C
-        self._views = [
-            (
-                self._M[i],
-                C[i - 1, :-2] if i else None,
-                C[i - 1, 2:] if i else None,
-                C[i - 1, 1:-1] if i else None,
-                self._negSx[i],
-                self._S[i],
-                self._Sx[i],
-                C[i, 1:-1],
-            )
-            for i in range(cols)
-        ]
-        self._rows = np.arange(rows)
+        # Compiled here, not on the first frame: ~1 s once per machine, then from numba's
+        # disk cache (~0.05 s per process).
+        _solve(np.zeros((1, 1)))
 
     def solve(self, cost: np.ndarray) -> SeamPath:
         """The cheapest path (see the module docstring) through ``cost`` (rows, cols), e >= 0."""
         if cost.shape != self.shape:
             raise ValueError(f"cost has shape {cost.shape}, expected {self.shape}")
-        e, S, Sx, negSx = self._e, self._S, self._Sx, self._negSx
-        np.copyto(e, cost.T)
-        np.cumsum(e, axis=1, out=S)
-        np.subtract(S, e, out=Sx)
-        np.negative(Sx, out=negSx)
-        X, Y = self._X, self._Y
-        Yr = Y[::-1]
-        minimum, add, subtract, acc = np.minimum, np.add, np.subtract, np.minimum.accumulate
-        for m, up, down, mid, nSx_i, S_i, Sx_i, C_i in self._views:
-            if up is not None:
-                minimum(up, down, out=m)
-                minimum(m, mid, out=m)
-            add(m, nSx_i, out=X)
-            acc(X, out=X)
-            add(X, S_i, out=X)
-            add(m, S_i, out=Y)
-            acc(Yr, out=Yr)
-            subtract(Y, Sx_i, out=Y)
-            minimum(X, Y, out=C_i)
-        return self._backtrack()
-
-    def _backtrack(self) -> SeamPath:
-        rows, cols = self.shape
-        S, Sx, C, M = self._S, self._Sx, self._C, self._M
-        idx = self._rows
-        # Entry row of the cheapest run ending at j, from above (k <= j) and from below (k >= j).
-        X = M - Sx
-        runX = np.minimum.accumulate(X, axis=1)
-        k_down = np.maximum.accumulate(np.where(runX == X, idx, 0), axis=1)
-        Y = (M + S)[:, ::-1]
-        runY = np.minimum.accumulate(Y, axis=1)
-        k_up = rows - 1 - np.maximum.accumulate(np.where(runY == Y, idx, 0), axis=1)[:, ::-1]
-        down = runX + S
-        up = runY[:, ::-1] - Sx
-        entry_of = np.where(down <= up, k_down, k_up)
-        # Which of the three previous-column rows (straight first on ties) gave m[k].
-        prev = np.stack([C[:-1, 1:-1], C[:-1, :-2], C[:-1, 2:]])  # (3, cols-1, rows)
-        step = np.array([0, -1, 1])[np.argmin(prev, axis=0)]
-        last = C[-1, 1:-1]
-        j = int(np.argmin(last))
-        total = float(last[j])
-        entry = np.empty(cols, np.int64)
-        exit_ = np.empty(cols, np.int64)
-        for i in range(cols - 1, -1, -1):
-            exit_[i] = j
-            k = int(entry_of[i, j])
-            entry[i] = k
-            if i:
-                j = k + int(step[i - 1, k])
-        return SeamPath(entry, exit_, total)
+        entry, exit_, total = _solve(np.ascontiguousarray(cost, np.float64))
+        return SeamPath(entry, exit_, float(total))
 
 
 def enhanced_dp(cost: np.ndarray) -> SeamPath:

@@ -110,7 +110,7 @@ def test_dp_edge_shapes(shape):
     assert path.cost == pytest.approx(brute_force(cost), abs=1e-9)
 
 
-def test_dp_buffers_are_reused_between_solves():
+def test_one_dp_solves_many_costs_of_its_shape():
     rng = np.random.default_rng(3)
     dp = EnhancedDP((4, 5))
     for _ in range(5):
