@@ -20,10 +20,10 @@ numpy the per-column work is too small to pay for ~10 array calls per column (80
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
-import numba
 import numpy as np
 
 #: Cost of a pixel the seam may not use (outside the overlap); e is normalised to mean ~2.
@@ -56,17 +56,7 @@ def path_cost(cost: np.ndarray, entry: np.ndarray, exit_: np.ndarray) -> float:
     return total
 
 
-def _jit(function):
-    """numba's compiled ``function``, cached on disk when there is a writable cache directory
-    (numba refuses to define a cached function without one)."""
-    try:
-        return numba.njit(cache=True, nogil=True)(function)
-    except RuntimeError:
-        return numba.njit(nogil=True)(function)
-
-
-@_jit
-def _solve(e):
+def _cheapest_path(e):
     """(entry, exit, cost) of the cheapest path through ``e`` (rows, cols), e >= 0. Ties:
     the straight move from column i-1 first, then the run entering in the row itself."""
     rows, cols = e.shape
@@ -111,6 +101,20 @@ def _solve(e):
     return entries, exits, total
 
 
+@functools.cache
+def _compiled_cheapest_path():
+    """numba's compiled :func:`_cheapest_path`, cached on disk when there is a writable cache
+    directory (numba refuses to define a cached function without one). numba is imported
+    here, not with the module: it costs ~100 MB per process, paid only by the processes that
+    find seams."""
+    import numba
+
+    try:
+        return numba.njit(cache=True, nogil=True)(_cheapest_path)
+    except RuntimeError:
+        return numba.njit(nogil=True)(_cheapest_path)
+
+
 class EnhancedDP:
     """The enhanced dynamic programming of eq. 10 for a fixed (rows, cols) grid, in
     O(rows * cols)."""
@@ -121,14 +125,15 @@ class EnhancedDP:
             raise ValueError(f"seam grid must be at least 1x1, got {shape}")
         self.shape = (rows, cols)
         # Compiled here, not on the first frame: ~1 s once per machine, then from numba's
-        # disk cache (~0.05 s per process).
-        _solve(np.zeros((1, 1)))
+        # disk cache (~0.3 s per process).
+        self._solve = _compiled_cheapest_path()
+        self._solve(np.zeros((1, 1)))
 
     def solve(self, cost: np.ndarray) -> SeamPath:
         """The cheapest path (see the module docstring) through ``cost`` (rows, cols), e >= 0."""
         if cost.shape != self.shape:
             raise ValueError(f"cost has shape {cost.shape}, expected {self.shape}")
-        entry, exit_, total = _solve(np.ascontiguousarray(cost, np.float64))
+        entry, exit_, total = self._solve(np.ascontiguousarray(cost, np.float64))
         return SeamPath(entry, exit_, float(total))
 
 
