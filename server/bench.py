@@ -364,6 +364,8 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
             return
         if service.get("/api/status")["stitch"]["model_id"] == job.get("id"):
             realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
+            stats = service.get(job["url"]).get("stats") or {}
+            realign["align_s"] = stats.get("seconds")  # stitching.align alone
             return
         state = service.get(job["url"]) if "url" in job else {"state": "failed"}
         if state.get("state") == "failed":
@@ -538,6 +540,11 @@ def _report(r: dict[str, Any]) -> None:
             f"  realign                HTTP {ra['http']}, new model in use after "
             f"{'never' if in_use is None else f'{in_use:.2f} s'}  [{_verdict(ok)} <= "
             f"{REALIGN_MAX_S:.0f} s]{'  error: ' + ra['error'] if ra.get('error') else ''}"
+        )
+        align_s = ra.get("align_s")
+        p(
+            f"{'':25s}of which stitching.align "
+            f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process)"
         )
         p(
             f"  fps during realign     lowest second {ra['fps_min_during']} {ra['fps_during']}  "
