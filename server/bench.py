@@ -80,7 +80,7 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--jitter-ms", type=float, default=0.0, help="the page's jitter buffer target (ms)"
     )
     p.add_argument(
-        "--codec", choices=("H264", "VP8"), default="H264", help="the one video codec offered"
+        "--codec", choices=("VP8", "H264"), default="VP8", help="the one video codec offered"
     )
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=run)

@@ -204,10 +204,7 @@ class Settings(BaseSettings):
 
     # WebRTC
     codecs: list[Literal["VP8", "H264"]] = Field(
-        ["H264", "VP8"],
-        min_length=1,
-        description="Video codecs offered, in preference order (H.264 first: tablets and "
-        "phones decode it in hardware; a browser without it gets VP8)",
+        ["VP8", "H264"], min_length=1, description="Video codecs offered, in preference order"
     )
     bitrate: int = Field(
         2_500_000, ge=100_000, le=50_000_000, description="Start video bitrate per viewer (bit/s)"

@@ -61,7 +61,7 @@ def test_bad_camera_uris(uri, words):
 def test_defaults_are_the_demo(tmp_path):
     s = load_settings(state_dir=tmp_path)
     assert s.ff == s.df == "demo" and s.demo
-    assert s.port == 8080 and s.codecs == ["H264", "VP8"]
+    assert s.port == 8080 and s.codecs == ["VP8", "H264"]
 
 
 def test_environment(monkeypatch, tmp_path):
