@@ -205,7 +205,7 @@ class _Worker:
         if m is not None and len(present) == 2:
             ff = to_size(images["ff"], m.sizes["ff"])
             df = to_size(images["df"], m.sizes["df"])
-            frame = m.stitcher.stitch(ff, df)
+            frame = m.stitcher.stitch(ff, df, copy=False)  # read only, until the next frame
             mode = "stitched"
             self.sample = {"ff": ff, "df": df}
         elif m is not None and present:

@@ -230,6 +230,8 @@ class Stitcher:
         self._ff_zeros = None if self._ff_offset else np.zeros_like(self._ff_buf)
 
         self._out = np.zeros((Hi, Wi, 3), np.uint8)
+        self._frame = self._out.view()  # what stitch(copy=False) returns
+        self._frame.flags.writeable = False
         V = self._ffm & self._dfm
         self._overlap = V
         self._has_overlap = bool(V.any())
@@ -452,11 +454,15 @@ class Stitcher:
         if self.compensator is not None:
             self.compensator.reset()
 
-    def stitch(self, ff: np.ndarray, df: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def stitch(
+        self, ff: np.ndarray, df: np.ndarray, out: np.ndarray | None = None, *, copy: bool = True
+    ) -> np.ndarray:
         """The (height, width, 3) uint8 FDF frame of one FF and one DF frame (BGR uint8).
 
         Raises :class:`FrameSizeError` if a frame does not have the size of the model's image.
         ``out`` (a (height, width, 3) uint8 array) receives the frame instead of a new array.
+        ``copy=False`` (without ``out``) may return the stitcher's own frame, read-only and
+        rewritten by the next call: one frame copy less, for a caller that only reads it.
         """
         ff = self._check(ff, "ff")
         df = self._check(df, "df")
@@ -499,7 +505,7 @@ class Stitcher:
         t5 = clock()
         if self.layout.identity:
             if out is None:
-                out = buf.copy()
+                out = buf.copy() if copy else self._frame
             else:
                 np.copyto(out, buf)
         else:

@@ -198,6 +198,13 @@ def test_out_parameter_and_fresh_arrays(model, pair):
     out = np.zeros_like(a)
     assert st.stitch(*pair, out=out) is out
     np.testing.assert_array_equal(out, b)
+    # Without a copy: the stitcher's own frame, read-only, the same memory every call.
+    own = st.stitch(*pair, copy=False)
+    np.testing.assert_array_equal(own, b)
+    assert not own.flags.writeable and np.shares_memory(own, st.stitch(*pair, copy=False))
+    with pytest.raises(ValueError):
+        own[0, 0] = 0
+    assert not np.shares_memory(st.stitch(*pair), own)
 
 
 def test_ff_translation_is_copied_not_remapped(model):
