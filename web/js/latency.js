@@ -71,7 +71,9 @@ export class LatencyProbe {
     this.enabled = false;
     this.offsetMs = 0; // server clock - local clock
     this.samples = []; // recent latencies (ms)
-    this.all = []; // [display time ms, latency ms] of the recent frames, for tests and the bench
+    // [display time ms, latency ms, ms from the frame's last packet to its display] of the
+    // recent frames, for tests and the bench
+    this.all = [];
     this.decoded = 0;
     this.missed = 0;
     this.canvas = document.createElement("canvas");
@@ -117,6 +119,7 @@ export class LatencyProbe {
     const v = this.video;
     if (!v.videoWidth || v.videoWidth < WIDTH || v.videoHeight < HEIGHT) return;
     const shown = performance.timeOrigin + (metadata.expectedDisplayTime || performance.now());
+    const received = metadata.receiveTime ? performance.timeOrigin + metadata.receiveTime : null;
     if (this.webcodecs !== false && typeof VideoFrame !== "undefined") {
       // Read the corner's luma straight from the decoded frame (no RGB conversion).
       let frame = null;
@@ -131,7 +134,7 @@ export class LatencyProbe {
         f.copyTo(buf, { rect }).then((layout) => {
           f.close();
           const { offset, stride } = layout[0];
-          this._record(decodeLuma(buf, offset, stride), shown);
+          this._record(decodeLuma(buf, offset, stride), shown, received);
         }, () => { f.close(); this.webcodecs = false; });
         return;
       } catch (e) {
@@ -140,10 +143,10 @@ export class LatencyProbe {
       }
     }
     this.ctx.drawImage(v, 0, 0, WIDTH, HEIGHT, 0, 0, WIDTH, HEIGHT);
-    this._record(decode(this.ctx.getImageData(0, 0, WIDTH, HEIGHT).data, WIDTH), shown);
+    this._record(decode(this.ctx.getImageData(0, 0, WIDTH, HEIGHT).data, WIDTH), shown, received);
   }
 
-  _record(stamped, shown) {
+  _record(stamped, shown, received) {
     if (stamped === null) {
       this.missed += 1;
       return;
@@ -151,7 +154,7 @@ export class LatencyProbe {
     const ms = latencyMs(stamped, shown + this.offsetMs);
     this.decoded += 1;
     this.samples.push(ms);
-    this.all.push([shown, ms]);
+    this.all.push([shown, ms, received === null ? null : shown - received]);
     if (this.samples.length > 300) this.samples.shift();
     if (this.all.length > 40000) this.all.splice(0, 10000);
   }
