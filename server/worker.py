@@ -120,7 +120,7 @@ def load_model(path: str, model_id: str, layout: Layout, sample: dict | None) ->
     w, h = model.canvas_size
     if out.shape != (h, w, 3):
         raise ValueError(f"the new model stitches {out.shape}, expected {(h, w, 3)}")
-    stitcher = stitching.Stitcher(model)  # fresh temporal state for the stream
+    stitcher.reset()  # the stream starts with no seam or gain history from the check
     return LoadedModel(model_id, path, model, stitcher, sizes, out_size)
 
 
