@@ -217,6 +217,7 @@ class Stitcher:
         # copy anyway), and its pixels that show nothing read those rows: black, for free.
         dw, dh = self._sizes["df"]
         self._df_source = np.zeros((dh + 2, dw, 3), np.uint8)
+        self._df_image = self._df_source[:dh]  # where DF (after gain) goes
         self._tables["ff"] = self._in_range(self._tables["ff"], self._ffm, (0, 0))
         self._tables["df"] = self._in_range(self._tables["df"], self._dfm, (0, dh))
 
@@ -469,8 +470,7 @@ class Stitcher:
         clock = time.perf_counter
         t0 = clock()
         buf = self._out
-        source = self._df_source
-        image = source[: df.shape[0]]
+        source, image = self._df_source, self._df_image
         if self.compensator is not None and self._samples is not None:
             self.compensator.update(
                 ff.reshape(-1, 3)[self._samples["ff"]], df.reshape(-1, 3)[self._samples["df"]]
