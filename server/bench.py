@@ -398,7 +398,7 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
     fps = per_second_fps(frames, t0, t1)
     lat_ms = [ms for shown, ms, _ in lat if t0 <= shown <= t1]
     # Each frame's last packet to its display, in the browser (rVFC receiveTime).
-    shown_ms = [late for shown, _, late in lat if t0 <= shown <= t1 and late is not None]
+    received_ms = [late for shown, _, late in lat if t0 <= shown <= t1 and late is not None]
     used = {p: cpu1.get(p, cpu0[p]) - cpu0[p] for p in cpu0}
     ncpu = os.cpu_count() or 1
     out: dict[str, Any] = {
@@ -409,8 +409,8 @@ def _measure(args, service: Service, browser) -> dict[str, Any]:
         "latency_p50_ms": pct(lat_ms, 50),
         "latency_p95_ms": pct(lat_ms, 95),
         "latency_samples": len(lat_ms),
-        "received_to_display_p50_ms": pct(shown_ms, 50),
-        "received_to_display_p95_ms": pct(shown_ms, 95),
+        "received_to_display_p50_ms": pct(received_ms, 50),
+        "received_to_display_p95_ms": pct(received_ms, 95),
         "latency_read_by": probe_path,
         "server_fps": round((status1["stitch"]["frames"] - status0["stitch"]["frames"]) / wall, 2),
         "stitch_ms_p50": status1["stitch"]["ms_p50"],
