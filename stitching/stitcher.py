@@ -113,6 +113,11 @@ TILE_OVERHEAD_PX = 5000
 #: DF remap tiling: the fixed cost of one more ``cv2.remap`` call, in pixels remapped.
 REMAP_TILE_OVERHEAD_PX = 3000
 REMAP_BAND_ROWS = 8
+#: The tallest DF remap tile. ``cv2.remap`` works through a call in blocks of at most 2**14
+#: pixels (128x128 on a wide tile, 16x1024 on a 16-row one); the wide, short blocks are
+#: 10-30 % faster on every rig here (measured: room_odd35's DF warp 10.2 -> 7.0 ms, pano_level
+#: 2.5 -> 2.1 ms), most on rotated maps, which read the source diagonally.
+REMAP_MAX_ROWS = 16
 #: A run of columns at least this wide without DF splits a band (narrower ones are bridged).
 REMAP_MIN_GAP_PX = 24
 
@@ -126,12 +131,13 @@ def cover(
     overhead_px: int,
     band_rows: int = REMAP_BAND_ROWS,
     min_gap_px: int = REMAP_MIN_GAP_PX,
+    max_rows: int = REMAP_MAX_ROWS,
 ):
     """Rectangles (y0, y1, x0, x1) that together cover every True pixel of ``mask``, chosen
     greedily to keep (area + ``overhead_px`` per rectangle) small: each band of
     ``band_rows`` rows is cut into column spans at gaps of ``min_gap_px`` or more, and a
-    band joins the rectangles above it when it has as many spans and widening them wastes
-    fewer pixels than a rectangle costs."""
+    band joins the rectangles above it when it has as many spans, they stay at most
+    ``max_rows`` tall, and widening them wastes fewer pixels than a rectangle costs."""
     h = mask.shape[0]
     groups: list[list] = []  # [y0, y1, [(x0, x1), ...]]
     for y0 in range(0, h, band_rows):
@@ -145,7 +151,12 @@ def cover(
             for a, b in zip(np.r_[0, cuts + 1], np.r_[cuts, len(cols) - 1], strict=True)
         ]
         last = groups[-1] if groups else None
-        if last is not None and last[1] == y0 and len(last[2]) == len(spans):
+        if (
+            last is not None
+            and last[1] == y0
+            and len(last[2]) == len(spans)
+            and y1 - last[0] <= max_rows
+        ):
             union = [
                 (min(a0, b0), max(a1, b1))
                 for (a0, a1), (b0, b1) in zip(last[2], spans, strict=True)

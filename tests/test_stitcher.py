@@ -15,7 +15,7 @@ import stitching
 from stitching.mesh import MeshWarp
 from stitching.model import AlignmentModel
 from stitching.quality import seam_jitter
-from stitching.stitcher import cover
+from stitching.stitcher import REMAP_MAX_ROWS, cover
 
 SIZE = (320, 240)
 
@@ -320,6 +320,7 @@ def test_cover_takes_every_true_pixel_in_few_rectangles():
         covered = np.zeros_like(mask)
         for y0, y1, x0, x1 in rects:
             assert 0 <= y0 < y1 <= mask.shape[0] and 0 <= x0 < x1 <= mask.shape[1]
+            assert y1 - y0 <= REMAP_MAX_ROWS
             covered[y0:y1, x0:x1] = True
         assert not (mask & ~covered).any()
     rects = cover(ring, overhead_px=3000)
