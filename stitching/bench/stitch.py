@@ -2,9 +2,10 @@
 
 For each rig and input size (640x480 rendered; 1280x720 by upscaling the rendered views --
 the alignment is re-estimated on the upscaled pair): the median ms per ``Stitcher.stitch``
-call on one core (``cv2.setNumThreads(1)``), fps, the median of one full-canvas ``cv2.remap``
-of the DF image measured interleaved with the stitch calls (same run, same load), their
-ratio, each stage's share of the stitch time, and the seam jitter (DESIGN.md: pixels whose
+call on one core (``cv2.setNumThreads(1)``) on consecutive frames, fps, the median of one
+full-canvas ``cv2.remap`` of the DF image measured in blocks alternating with the stitch calls
+(same run, same load), their ratio, the stitch's median right after a remap block (cold
+caches), each stage's share of the stitch time, and the seam jitter (DESIGN.md: pixels whose
 seam label flips between consecutive frames, per canvas column, mean over frames) on the
 noisy moving-obstacle sequence with and without the temporal term (eq. 14).
 """
@@ -40,6 +41,7 @@ class Row:
     canvas: tuple[int, int] = (0, 0)
     ms: float = float("nan")
     cpu_ms: float = float("nan")  # thread CPU time per call (less sensitive to other load)
+    cold_ms: float = float("nan")  # right after a block of full-canvas remaps
     remap_ms: float = float("nan")
     runs_ms: list = field(default_factory=list)  # the median of every repeat
     shares: dict = field(default_factory=dict)
@@ -97,9 +99,28 @@ def _resize(pair, size):
     return tuple(cv2.resize(im, size, interpolation=cv2.INTER_LINEAR) for im in pair)
 
 
+#: Stitch and remap calls alternate in blocks of this many: both are timed in the same run
+#: (same load), and the stitch runs as it does in use, one frame after another.
+BLOCK = 10
+
+
+@dataclass
+class Timing:
+    """Medians of one timing run, in seconds; ``stages`` sums each stage over the run."""
+
+    stitch: float
+    cpu: float  # thread CPU time per stitch call (less sensitive to other load)
+    cold: float  # the first stitch call after a block of full-canvas remaps
+    remap: float
+    stages: dict
+
+
 def time_stitch(model, seq, calls: int, repeat: int, temporal_weight: float):
-    """Best of ``repeat`` runs of ``calls`` interleaved stitch + full-canvas remap calls:
-    (stitch s, stitch thread-CPU s, remap s, stage seconds, every run's median stitch s)."""
+    """Best of ``repeat`` runs of ``calls`` stitch calls on consecutive frames of ``seq``, in
+    blocks of :data:`BLOCK` alternating with as many full-canvas remaps of the DF image:
+    (the best run's :class:`Timing`, every run's median stitch s). A remap block leaves the
+    caches full of its 12-17 MB of tables and canvas, so each block's first stitch call is
+    timed apart as the cold one."""
     st = Stitcher(model, temporal_weight=temporal_weight)
     mx, my = model.float_maps("df")
     m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
@@ -111,32 +132,35 @@ def time_stitch(model, seq, calls: int, repeat: int, temporal_weight: float):
     clock, cpu = time.perf_counter, time.thread_time
     best, runs = None, []
     for _ in range(repeat):
-        t_stitch, t_cpu, t_remap = [], [], []
+        t_stitch, t_cpu, t_cold, t_remap = [], [], [], []
         stages = dict.fromkeys(STAGES, 0.0)
-        for k in range(calls):
-            ff, df = seq[k % len(seq)]
-            c0 = cpu()
-            t0 = clock()
-            st.stitch(ff, df)
-            t1 = clock()
-            c1 = cpu()
-            cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
-            t2 = clock()
-            t_stitch.append(t1 - t0)
-            t_cpu.append(c1 - c0)
-            t_remap.append(t2 - t1)
-            for s in STAGES:
-                stages[s] += st.timings[s]
-        run = (
-            float(np.median(t_stitch)),
-            float(np.median(t_cpu)),
-            float(np.median(t_remap)),
-            stages,
+        for b0 in range(0, calls, BLOCK):
+            block = range(b0, min(calls, b0 + BLOCK))
+            for k in block:
+                ff, df = seq[k % len(seq)]
+                c0 = cpu()
+                t0 = clock()
+                st.stitch(ff, df)
+                t1 = clock()
+                c1 = cpu()
+                t_stitch.append(t1 - t0)
+                t_cpu.append(c1 - c0)
+                if k == b0:
+                    t_cold.append(t1 - t0)
+                for s in STAGES:
+                    stages[s] += st.timings[s]
+            for k in block:
+                df = seq[k % len(seq)][1]
+                t0 = clock()
+                cv2.remap(df, m1, m2, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
+                t_remap.append(clock() - t0)
+        run = Timing(
+            *(float(np.median(t)) for t in (t_stitch, t_cpu, t_cold, t_remap)), stages=stages
         )
-        runs.append(run[0])
-        if best is None or run[0] < best[0]:
+        runs.append(run.stitch)
+        if best is None or run.stitch < best.stitch:
             best = run
-    return (*best, runs)
+    return best, runs
 
 
 def measure(
@@ -161,16 +185,17 @@ def measure(
         return row
     row.canvas = tuple(model.canvas_size)
     seq = [_resize(f, size) for f in frames]
-    stitch_s, cpu_s, remap_s, stages, runs = time_stitch(model, seq, calls, repeat, temporal_weight)
-    row.ms, row.cpu_ms, row.remap_ms = 1e3 * stitch_s, 1e3 * cpu_s, 1e3 * remap_s
+    timing, runs = time_stitch(model, seq, calls, repeat, temporal_weight)
+    row.ms, row.cpu_ms = 1e3 * timing.stitch, 1e3 * timing.cpu
+    row.cold_ms, row.remap_ms = 1e3 * timing.cold, 1e3 * timing.remap
     row.runs_ms = [1e3 * v for v in runs]
-    total = sum(stages.values())
-    row.shares = {s: stages[s] / total for s in STAGES}
+    total = sum(timing.stages.values())
+    row.shares = {s: timing.stages[s] / total for s in STAGES}
     if video_max is not None:
         row.video = fit_size(row.canvas, video_max)
         small = model.scaled_to(row.video) if row.video != row.canvas else model
-        video_s, _, video_remap_s, _, _ = time_stitch(small, seq, calls, repeat, temporal_weight)
-        row.video_ms, row.video_remap_ms = 1e3 * video_s, 1e3 * video_remap_s
+        video, _ = time_stitch(small, seq, calls, repeat, temporal_weight)
+        row.video_ms, row.video_remap_ms = 1e3 * video.stitch, 1e3 * video.remap
     for temporal in (True, False):
         s2 = Stitcher(model, temporal=temporal, temporal_weight=temporal_weight)
         masks = []
@@ -188,13 +213,16 @@ def measure(
 def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tuple) -> None:
     print(
         f"telestitch bench stitch: one core (cv2.setNumThreads(1)); ms = best of {repeat} "
-        f"run(s) of the median of {calls} stitch calls, remap = one full-canvas cv2.remap "
-        f"interleaved in the same run; jitter over {frames} noisy moving-obstacle frames; "
+        f"run(s) of the median of {calls} stitch calls on consecutive frames, in blocks of "
+        f"{BLOCK} alternating with as many full-canvas cv2.remap calls (remap: their median; "
+        "cold: the median of each block's first stitch, right after the remaps); jitter over "
+        f"{frames} noisy moving-obstacle frames; "
         f"load average {load[0]:.2f} before, {os.getloadavg()[0]:.2f} after, "
         f"{os.cpu_count()} cores"
     )
     head = (
-        f"{'rig':18s} {'input':>9s} {'canvas':>9s} {'ms':>6s} {'cpu ms':>6s} {'fps':>6s} "
+        f"{'rig':18s} {'input':>9s} {'canvas':>9s} {'ms':>6s} {'cpu ms':>6s} {'cold':>6s} "
+        f"{'fps':>6s} "
         f"{'remap':>6s} "
         f"{'ratio':>5s}  "
         + " ".join(f"{s[:7]:>7s}" for s in STAGES)
@@ -211,7 +239,8 @@ def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tup
         shares = " ".join(f"{100 * r.shares[s]:6.1f}%" for s in STAGES)
         jr = r.jitter_t / r.jitter_free if r.jitter_free > 0 else float("nan")
         print(
-            f"{r.rig:18s} {size:>9s} {canvas:>9s} {r.ms:6.2f} {r.cpu_ms:6.2f} {r.fps:6.1f} "
+            f"{r.rig:18s} {size:>9s} {canvas:>9s} {r.ms:6.2f} {r.cpu_ms:6.2f} {r.cold_ms:6.2f} "
+            f"{r.fps:6.1f} "
             f"{r.remap_ms:6.2f} "
             f"{r.ratio:5.2f}  {shares}  {r.jitter_t:6.3f} {r.jitter_free:6.3f} {jr:5.2f}  "
             f"{'yes' if r.passes() else 'NO'}"
