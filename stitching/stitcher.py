@@ -108,6 +108,11 @@ DEFAULT_TEMPORAL_WEIGHT = 0.5
 #: small misalignment once gains are compensated; 4 (radius 43 px) cost ~0.6 ms more per
 #: 640x480 frame and ~1.5 ms more per 1280x720 frame.
 DEFAULT_BANDS = 3
+#: Overlap pixel pairs the gain is estimated from per frame. Each is a cache miss in both
+#: frames: 2000 cost 0.3 ms to gather, 500 cost 0.06 ms. With 500 a frame's estimate varies by
+#: 0.1-0.3 % on the noisy obstacle sequences (0.06-0.15 % with 2000); the smoothed gain, by a
+#: quarter of that: under a tenth of a grey level.
+GAIN_SAMPLES = 500
 #: Blend tiling: the fixed cost of one more tile, in pixels of band area.
 TILE_OVERHEAD_PX = 5000
 #: DF remap tiling: the fixed cost of one more ``cv2.remap`` call, in pixels remapped.
@@ -416,14 +421,15 @@ class Stitcher:
         self._rows = np.arange(Hi)[:, None]
 
     def _gain_samples(self, V_model: np.ndarray) -> None:
-        """Source pixels of both images at up to ~2000 points inside the overlap."""
+        """Source pixels of both images at about :data:`GAIN_SAMPLES` points inside the
+        overlap."""
         self._samples = None
         if self.compensator is None or not V_model.any():
             return
         inner = cv2.erode(V_model.view(np.uint8), np.ones((5, 5), np.uint8)) > 0
         if not inner.any():
             inner = V_model
-        step = max(1, int(np.sqrt(np.count_nonzero(inner) / 2000)))
+        step = max(1, int(np.sqrt(np.count_nonzero(inner) / GAIN_SAMPLES)))
         grid = np.zeros_like(inner)
         grid[::step, ::step] = True
         ys, xs = np.nonzero(inner & grid)
