@@ -277,7 +277,8 @@ def per_second_fps(times_ms: list[float], t0: float, t1: float) -> list[int]:
 
 
 def pct(values: list[float], p: float) -> float | None:
-    return float(np.percentile(values, p)) if values else None
+    """The ``p``-th percentile of ``values`` in ms, to 0.1 ms (None for no values)."""
+    return round(float(np.percentile(values, p)), 1) if values else None
 
 
 def run(args: argparse.Namespace) -> int:
