@@ -45,6 +45,11 @@ class Aligner:
     dense_sigma: float = 12.0
     outlier_px: float = 3.0
     lens_prior: bool = True
+    #: Images wider than this are aligned at this width (aspect kept) and the model is scaled
+    #: up to them (:meth:`AlignmentModel.for_images`): the stages' parameters are in pixels
+    #: of a ~640 px wide image (the paper's), and a 1280 px pair costs ~4x the time. None: as
+    #: given.
+    max_width: int | None = 640
 
     def __post_init__(self):
         if self.rematcher is None:
@@ -88,6 +93,14 @@ class Aligner:
         started = time.perf_counter()
         ff = check_image(ff, "FF")
         df = check_image(df, "DF")
+        small = [_narrowed(im, self.max_width) for im in (ff, df)]
+        if small[0] is ff and small[1] is df:
+            return self._align(ff, df, started)
+        model = self._align(*small, started).for_images(ff.shape[1::-1], df.shape[1::-1])
+        model.stats["seconds"] = time.perf_counter() - started
+        return model
+
+    def _align(self, ff: np.ndarray, df: np.ndarray, started: float) -> AlignmentModel:
         ff_valid, df_valid = valid_mask(ff), valid_mask(df)
         ff_size = (ff.shape[1], ff.shape[0])
         df_size = (df.shape[1], df.shape[0])
@@ -147,6 +160,15 @@ class Aligner:
             weight=self.warp.weight,
         )
         return model
+
+
+def _narrowed(image: np.ndarray, max_width: int | None) -> np.ndarray:
+    """``image`` scaled down to ``max_width`` (aspect kept), or itself when not wider."""
+    h, w = image.shape[:2]
+    if max_width is None or w <= max_width:
+        return image
+    size = (int(max_width), max(1, round(h * max_width / w)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def canvas_gap(model: AlignmentModel, ff_pts: np.ndarray, df_pts: np.ndarray) -> np.ndarray:

@@ -52,6 +52,20 @@ class MeshWarp:
     def translated(self, offset: np.ndarray) -> MeshWarp:
         return MeshWarp(self.image_size, self.step, self.vertices + np.asarray(offset, float))
 
+    def for_image(self, image_size: tuple[int, int], scale: float, canvas_scale: float):
+        """This warp for the image scaled by ``scale`` to ``image_size``, onto the canvas scaled
+        by ``canvas_scale`` (pixel-edge convention: p -> (p + 0.5) * scale - 0.5 in both). When
+        the new height is not exactly ``scale`` times the old one, the grid gains or loses its
+        last row (extrapolated linearly from the two before it)."""
+        step = self.step * scale
+        vertices = (self.vertices + 0.5) * canvas_scale - 0.5
+        rows, cols = self.grid(image_size, step).shape[:2]
+        while vertices.shape[0] < rows:
+            vertices = np.concatenate([vertices, 2 * vertices[-1:] - vertices[-2:-1]], axis=0)
+        while vertices.shape[1] < cols:
+            vertices = np.concatenate([vertices, 2 * vertices[:, -1:] - vertices[:, -2:-1]], 1)
+        return MeshWarp(tuple(image_size), float(step), vertices[:rows, :cols].copy())
+
     def _locate(self, points: np.ndarray):
         """Cell indices, in-cell coordinates (a, b) in [0, 1] and the inside-domain mask."""
         w, h = self.image_size

@@ -78,6 +78,38 @@ class AlignmentModel:
         stats = {**self.stats, "canvas_scale": [round(float(r), 6) for r in ratio]}
         return AlignmentModel((sw, sh), warps, self.valid, stats, self.inlier_matches)
 
+    def for_images(self, ff_size: tuple[int, int], df_size: tuple[int, int]) -> AlignmentModel:
+        """The same alignment for FF and DF images of ``ff_size`` and ``df_size`` (width,
+        height): the model's own images scaled, each by one factor k = new width / old width
+        (its height must follow to within a pixel). An image point ``p`` stands for
+        ``(p + 0.5) * k - 0.5`` (pixel centres stay centres); the canvas scales with FF, so FF
+        keeps its resolution on it. ``stats`` stay as measured (pixels of the old images) and
+        gain ``input_scale``."""
+        sizes = {"ff": tuple(int(v) for v in ff_size), "df": tuple(int(v) for v in df_size)}
+        scale = {}
+        for n, (w, h) in sizes.items():
+            ow, oh = self.image_size(n)
+            k = w / ow
+            if w < 1 or abs(h - k * oh) > max(1.0, k / 2):
+                raise ValueError(
+                    f"{n.upper()} size {w}x{h} is not the model's {ow}x{oh} scaled (the aspect "
+                    "ratio must stay)"
+                )
+            scale[n] = k
+        kc = scale["ff"]
+        W, H = self.canvas_size
+        warps = {n: self.warps[n].for_image(sizes[n], scale[n], kc) for n in NAMES}
+        valid = {
+            n: cv2.resize(self.valid[n].view(np.uint8), sizes[n], interpolation=cv2.INTER_NEAREST)
+            > 0
+            for n in NAMES
+        }
+        matches = zip(self.inlier_matches, NAMES, strict=True)
+        ff_pts, df_pts = ((p + 0.5) * scale[n] - 0.5 for p, n in matches)
+        stats = {**self.stats, "input_scale": {n: round(float(k), 6) for n, k in scale.items()}}
+        canvas = (max(1, round(W * kc)), max(1, round(H * kc)))
+        return AlignmentModel(canvas, warps, valid, stats, (ff_pts, df_pts))
+
     def image_size(self, name: str) -> tuple[int, int]:
         """(width, height) of the input image ``name`` the model was made for."""
         return self._warp(name).image_size

@@ -135,3 +135,53 @@ def test_fisheye_rim_pair_fails_clearly_or_aligns():
         assert "matches" in str(exc) or "overlap" in str(exc)
     else:
         assert model.stats["residual_px"] < 4.0
+
+
+def test_a_model_for_scaled_images_maps_their_points_as_the_original_does(carpark_model):
+    (fw, fh), (dw, dh) = carpark_model.image_size("ff"), carpark_model.image_size("df")
+    big = carpark_model.for_images((2 * fw, 2 * fh), (3 * dw, 3 * dh))
+    assert big.image_size("ff") == (2 * fw, 2 * fh) and big.image_size("df") == (3 * dw, 3 * dh)
+    assert big.valid["df"].shape == (3 * dh, 3 * dw)
+    rng = np.random.default_rng(0)
+    for name, k in (("ff", 2), ("df", 3)):
+        w, h = carpark_model.image_size(name)
+        pts = rng.uniform([0, 0], [w - 1, h - 1], (500, 2))
+        small = carpark_model.map_points(name, pts)
+        # Pixel centres stay centres: p -> (p + 0.5) k - 0.5 in the image, the canvas with FF.
+        scaled = big.map_points(name, (pts + 0.5) * k - 0.5)
+        on = np.isfinite(small).all(axis=1)
+        np.testing.assert_allclose(scaled[on], (small[on] + 0.5) * 2 - 0.5, atol=1e-6)
+    with pytest.raises(ValueError, match="aspect ratio"):
+        carpark_model.for_images((2 * fw, fh), (dw, dh))
+
+
+def test_wide_images_are_aligned_at_the_working_width_and_the_model_scaled_up():
+    """room_rot90 at twice its rendered size: aligned as given, the residual is 5.3 px RMS
+    (over the 4 px limit: the stages' pixel parameters suit ~640 px wide images) and it fails.
+    At the working width it aligns, and the scaled model is exactly the working-width model:
+    twice its ground-truth error in the big images' pixels. (That error, 1.7 px, is above the
+    rendered size's 0.6 px: the images went up and down again and are blurred.)"""
+    import cv2
+
+    from stitching import quality
+    from stitching.scenes import RIGS, render_pair
+
+    pair = render_pair(RIGS["room_rot90"], noise_sigma=2, seed=1)
+    up = [cv2.resize(im, (1280, 960), interpolation=cv2.INTER_LINEAR) for im in (pair.ff, pair.df)]
+    model = stitching.align(*up)
+    assert model.image_size("ff") == model.image_size("df") == (1280, 960)
+    with pytest.raises(stitching.AlignmentError, match="residual"):
+        stitching.align(*up, max_width=None)
+    narrowed = [cv2.resize(im, (640, 480), interpolation=cv2.INTER_AREA) for im in up]
+    working = stitching.align(*narrowed)
+    np.testing.assert_allclose(model.canvas_size, 2 * np.array(working.canvas_size), atol=1)
+
+    def rmse(errors):
+        return float(np.sqrt(np.nanmean(errors**2)))
+
+    working_err = rmse(quality.alignment_errors(working, pair.truth_ff, pair.truth_df))
+    truth = [(p + 0.5) * 2 - 0.5 for p in (pair.truth_ff, pair.truth_df)]
+    big_err = rmse(quality.alignment_errors(model, *truth))
+    assert big_err / 2 == pytest.approx(working_err, rel=1e-6) and working_err < 2.0
+    frame = stitching.Stitcher(model).stitch(*up)
+    assert frame.shape == (model.canvas_size[1], model.canvas_size[0], 3)
