@@ -179,7 +179,10 @@ def measure(
     row = Row(rig_name, tuple(size))
     ff0, df0 = _resize(clean, size)
     try:
-        model = align(ff0, df0)
+        # As given, not at align's 640 px working width: the 1280x720 pairs are the 640x480
+        # renders stretched (pixels 1.5 times wider than tall, unlike any camera's), and
+        # narrowed back to 640x360 room_wide_rot270 no longer aligns (5.5 px residual).
+        model = align(ff0, df0, max_width=None)
     except AlignmentError as exc:
         row.error = f"alignment failed: {exc}"
         return row
