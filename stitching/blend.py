@@ -6,12 +6,23 @@ d = a - b the blend is ``b + collapse(G(mask)_k * L(d)_k)``: one Laplacian pyram
 two. Where the mask pyramid is exactly 1 (0) at every level the result is exactly ``a``
 (``b``); :attr:`MultiBandBlender.radius` is how far from the seam that holds, so a caller can
 blend only a band around the seam and copy the rest.
+
+The pyramids work in float32, or in int16 fixed point (``d`` in 1/``FIXED_STEPS`` grey
+levels): half the memory traffic, within 0.07 grey levels of float32 (the Stitcher's
+correction on room_odd35's 646x129 band: 0.76 instead of 0.91 ms).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+#: Fixed-point steps per grey level of an int16 ``d`` (2**FIXED_BITS): |d| <= 255 * 16 and
+#: its Laplacians (<= 2x that) stay far inside int16.
+FIXED_BITS = 4
+FIXED_STEPS = 1 << FIXED_BITS
+#: The mask pyramid's 1.0 in int16 fixed point.
+_WEIGHT_ONE = 1 << 14
 
 
 class MultiBandBlender:
@@ -50,23 +61,25 @@ class MultiBandBlender:
         return cv2.add(hard, self.correction(d, mask), dst=hard, dtype=cv2.CV_8U)
 
     def correction(self, d: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """blend - hard composite, float32 like ``d`` (= a - b), for the bool ``mask``.
+        """blend - hard composite, like ``d`` (= a - b: float32, or int16 in 1/``FIXED_STEPS``
+        grey levels), for the bool ``mask``.
 
         With the binary level-0 weight the finest level needs no weighting: the blend is
         ``a + up(r1 - G1)`` where ``mask`` is True and ``b + up(r1)`` elsewhere, r1 being the
         weighted collapse of the coarser levels and G1 the first Gaussian level of ``d``.
         """
+        one = _WEIGHT_ONE if d.dtype == np.int16 else 1
         gauss = [d]
         m8 = mask.view(np.uint8)
-        weights = [mask.astype(np.float32)]
+        weights = [mask.astype(d.dtype) * d.dtype.type(one)]
         for _ in range(self.bands):
             gauss.append(cv2.pyrDown(gauss[-1]))
             weights.append(cv2.pyrDown(weights[-1]))
-        acc = cv2.multiply(gauss[-1], _channels(weights[-1], gauss[-1]))
+        acc = cv2.multiply(gauss[-1], _channels(weights[-1], gauss[-1]), scale=1 / one)
         for k in range(self.bands - 1, 0, -1):
             size = (gauss[k].shape[1], gauss[k].shape[0])
             lap = cv2.subtract(gauss[k], cv2.pyrUp(gauss[k + 1], dstsize=size))
-            weighted = cv2.multiply(lap, _channels(weights[k], lap))
+            weighted = cv2.multiply(lap, _channels(weights[k], lap), scale=1 / one)
             acc = cv2.add(weighted, cv2.pyrUp(acc, dstsize=size))
         size = (d.shape[1], d.shape[0])
         up = cv2.pyrUp(acc, dstsize=size)

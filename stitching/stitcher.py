@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .blend import MultiBandBlender
+from .blend import FIXED_BITS, FIXED_STEPS, MultiBandBlender
 from .errors import FrameSizeError
 from .exposure import GainCompensator
 from .seam import DPSeamFinder, SeamPath
@@ -415,7 +415,8 @@ class Stitcher:
         bw = self._box_cols[1] - self._box_cols[0]
         self._tile_widths = [w for w in (512, 384, 256, 192, 128) if w < bw]
         self._zeros = np.zeros((Hi, bw, 3), np.uint8)
-        self._d = np.zeros((Hi, bw, 3), np.float32)  # FF - DF on the overlap, 0 elsewhere
+        # FF - DF on the overlap in 1/FIXED_STEPS grey levels, 0 elsewhere.
+        self._d = np.zeros((Hi, bw, 3), np.int16)
         self._overlap8 = V.view(np.uint8)
         self._mask = np.zeros((Hi, bw), bool)  # the band's "above the seam" mask
         self._rows = np.arange(Hi)[:, None]
@@ -590,7 +591,8 @@ class Stitcher:
             Os = buf[ay0:ay1, ax0:ax1]
             ds = d[ay0 - by0 : ay1 - by0, ax0 - c0 : ax1 - c0]
             # d = FF - DF on the overlap (buf still holds DF there); 0 elsewhere (never written).
-            cv2.subtract(Fs, Os, dst=ds, mask=self._overlap8[ay0:ay1, ax0:ax1], dtype=cv2.CV_32F)
+            cv2.subtract(Fs, Os, dst=ds, mask=self._overlap8[ay0:ay1, ax0:ax1], dtype=cv2.CV_16S)
+            np.left_shift(ds, FIXED_BITS, out=ds)
             # The hard composite: FF above the seam, except the few pixels of FF's rect that
             # FF does not show (kept as they are).
             fys, fxs = self._fix
@@ -610,7 +612,9 @@ class Stitcher:
                 mask[r0 - by0 : r1 - by0, e0 - c0 : e1 - c0],
             )
             dst = buf[r0:r1, t0:t1]
-            cv2.add(dst, corr[:, t0 - e0 : t1 - e0], dst=dst, dtype=cv2.CV_8U)
+            cv2.addWeighted(
+                dst, 1.0, corr[:, t0 - e0 : t1 - e0], 1 / FIXED_STEPS, 0.0, dst=dst, dtype=cv2.CV_8U
+            )
         cv2.copyTo(self._zeros[: by1 - by0], self._neither8[by0:by1, c0:c1], box)
 
     def _tiles(self, nb: np.ndarray, by0: int, by1: int) -> list[tuple[int, ...]]:
