@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import stitching
-from stitching.blend import MultiBandBlender
+from stitching.blend import FIXED_STEPS, MultiBandBlender
 from stitching.exposure import GainCompensator
 
 from .test_stitcher import noisy, outside, render, synthetic_model, texture
@@ -33,6 +33,20 @@ def test_blend_is_exact_beyond_its_radius_and_smooth_across_the_seam(bands):
     assert (np.diff(col) <= 0).all()  # monotone from a down to b
     # The 100-level step is spread: at most a fifth of it between neighbouring rows.
     assert np.abs(np.diff(col)).max() <= 100 / (5 if bands > 1 else 1.5)
+
+
+@pytest.mark.parametrize("bands", [1, 3])
+def test_fixed_point_correction_matches_float(bands):
+    rng = np.random.default_rng(1)
+    a = cv2.GaussianBlur(rng.integers(0, 256, (96, 160, 3), dtype=np.uint8), (0, 0), 2)
+    b = cv2.GaussianBlur(rng.integers(0, 256, (96, 160, 3), dtype=np.uint8), (0, 0), 2)
+    mask = np.arange(96)[:, None] < (40 + np.arange(160) // 10)[None, :]
+    blender = MultiBandBlender(bands)
+    exact = blender.correction(cv2.subtract(a, b, dtype=cv2.CV_32F), mask)
+    fixed = cv2.subtract(a, b, dtype=cv2.CV_16S) * np.int16(FIXED_STEPS)
+    got = blender.correction(fixed, mask)
+    assert got.dtype == np.int16
+    assert np.abs(got / FIXED_STEPS - exact).max() < 0.1  # grey levels
 
 
 def test_blend_reproduces_the_images_where_they_agree():
