@@ -264,10 +264,18 @@ class Stitcher:
         dx0, dy0, dx1, dy1 = self._tables["df"][0]
         # DF is remapped only where it shows (its ROI also spans FF-only and empty canvas).
         _, dm1, dm2 = self._tables["df"]
-        Od = self._out[dy0:dy1, dx0:dx1]
+        # (map1, map2, canvas rows and columns) of each DF tile.
         self._df_tiles = [
-            (dm1[a:b, c:d], dm2[a:b, c:d], Od[a:b, c:d])
+            (dm1[a:b, c:d], dm2[a:b, c:d], (slice(dy0 + a, dy0 + b), slice(dx0 + c, dx0 + d)))
             for a, b, c, d in cover(self._dfm[dy0:dy1, dx0:dx1], REMAP_TILE_OVERHEAD_PX)
+        ]
+        # A frame composed straight into a new array (no copy of the stitcher's own) starts
+        # with these rectangles zeroed: every pixel that neither a DF tile nor FF writes.
+        written = self._ffm.copy()
+        for *_, (rows, cols) in self._df_tiles:
+            written[rows, cols] = True
+        self._unwritten = [
+            (slice(a, b), slice(c, d)) for a, b, c, d in cover(~written, REMAP_TILE_OVERHEAD_PX)
         ]
         # Pixels of FF's remap buffer that show nothing (only when FF is remapped).
         self._ff_blank8 = np.ascontiguousarray(~self._ffm[fy0:fy1, fx0:fx1]).view(np.uint8)
@@ -398,6 +406,12 @@ class Stitcher:
         ws = -(-(ox1 - ox0) // fx)
         self._seam_box = (int(ox0), int(oy0), int(ox0 + ws * fx), int(oy0 + hs * fy))
         self._gray = {n: np.zeros((hs * fy, ws * fx), np.uint8) for n in ("ff", "df")}
+        # 255 where DF shows in the seam box: elsewhere its grey is 0, not whatever the canvas
+        # holds there before FF is composed (the last frame's FF, or nothing yet).
+        shows = np.zeros((hs * fy, ws * fx), np.uint8)
+        box = self._dfm[oy0 : oy0 + hs * fy, ox0 : ox0 + ws * fx]
+        shows[: box.shape[0], : box.shape[1]] = np.where(box, 255, 0)
+        self._seam_df255 = shows
         Vbox = np.zeros((hs * fy, ws * fx), np.float32)
         ih = min(oy0 + hs * fy, Hi) - oy0
         iw = min(ox0 + ws * fx, Wi) - ox0
@@ -479,7 +493,8 @@ class Stitcher:
         """The (height, width, 3) uint8 FDF frame of one FF and one DF frame (BGR uint8).
 
         Raises :class:`FrameSizeError` if a frame does not have the size of the model's image.
-        ``out`` (a (height, width, 3) uint8 array) receives the frame instead of a new array.
+        ``out`` (a C-contiguous (height, width, 3) uint8 array) receives the frame instead of a
+        new array; either way the frame is composed straight into it, not copied.
         ``copy=False`` (without ``out``) may return the stitcher's own frame, read-only and
         rewritten by the next call: one frame copy less, for a caller that only reads it.
         """
@@ -487,7 +502,7 @@ class Stitcher:
         df = self._check(df, "df")
         clock = time.perf_counter
         t0 = clock()
-        buf = self._out
+        buf = self._frame_buffer(out, copy)
         source, image = self._df_source, self._df_image
         if self.compensator is not None and self._samples is not None:
             self.compensator.update(
@@ -497,7 +512,8 @@ class Stitcher:
         if df is not image:
             np.copyto(image, df)
         t1 = clock()
-        for m1, m2, dst in self._df_tiles:
+        for m1, m2, (rows, cols) in self._df_tiles:
+            dst = buf[rows, cols]
             cv2.remap(source, m1, m2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
         F = self._warp_ff(ff)
         t2 = clock()
@@ -521,17 +537,35 @@ class Stitcher:
         #: frame is exactly the warped images (FF above the seam, DF below, after gain).
         self.band = self.layout.rect_to_model((c0, by0, c1, by1), Hi)
         t5 = clock()
-        if self.layout.identity:
-            if out is None:
-                out = buf.copy() if copy else self._frame
-            else:
-                np.copyto(out, buf)
+        if buf is not self._out:
+            out = buf
+        elif self.layout.identity:
+            out = self._frame
         else:
             out = self.layout.to_model(buf, out)
         t6 = clock()
         for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6), strict=True):
             self.timings[k] = b - a
         return out
+
+    def _frame_buffer(self, out: np.ndarray | None, copy: bool) -> np.ndarray:
+        """Where this frame is composed: on the model's orientation, straight into ``out`` or a
+        new array (its unwritten pixels zeroed: ~4x less than copying a whole frame), or the
+        stitcher's own frame for ``copy=False``; otherwise the stitcher's internal canvas."""
+        if not self.layout.identity or (out is None and not copy):
+            return self._out
+        shape = self._out.shape
+        if out is None:
+            buf = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(
+                f"out must be a C-contiguous {shape} uint8 array, got {out.dtype} {out.shape}"
+            )
+        else:
+            buf = out
+        for rows, cols in self._unwritten:
+            buf[rows, cols] = 0
+        return buf
 
     def _find_seam(self, F: np.ndarray, buf: np.ndarray) -> np.ndarray:
         """Per internal canvas column, the first row that does not take FF (in the overlap)."""
@@ -552,6 +586,7 @@ class Stitcher:
         )
         bx1, by1 = min(x1, Wi), min(y1, Hi)
         cv2.cvtColor(buf[y0:by1, x0:bx1], cv2.COLOR_BGR2GRAY, dst=gd[: by1 - y0, : bx1 - x0])
+        cv2.bitwise_and(gd, self._seam_df255, dst=gd)
         hs, ws = self.seam_finder.shape
         a = cv2.resize(gf, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float32)
         b = cv2.resize(gd, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float32)

@@ -337,6 +337,28 @@ def rig_pair():
     return pair.ff, pair.df, stitching.align(pair.ff, pair.df)
 
 
+def test_frames_do_not_depend_on_what_the_output_array_held():
+    """A frame composed into a new array or a caller's ``out`` (here full of noise) equals the
+    stitcher's own frame (``copy=False``), frame after frame (room_odd35: much of its canvas
+    is empty): every pixel is written before it is read or returned."""
+    from stitching.bench.stitch import obstacle_frames
+    from stitching.scenes import RIGS, render_pair
+
+    rig = RIGS["room_odd35"]
+    pair = render_pair(rig, noise_sigma=2, seed=1)
+    model = stitching.align(pair.ff, pair.df)
+    own, fresh, into = (stitching.Stitcher(model) for _ in range(3))
+    rng = np.random.default_rng(0)
+    w, h = model.canvas_size
+    for k, (ff, df) in enumerate(obstacle_frames(rig, 20, 2.0, seed=0)):
+        noise = rng.integers(0, 256, (h, w, 3), np.uint8)
+        expected = own.stitch(ff, df, copy=False)
+        np.testing.assert_array_equal(fresh.stitch(ff, df), expected, err_msg=f"frame {k}")
+        np.testing.assert_array_equal(into.stitch(ff, df, out=noise), expected)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        into.stitch(ff, df, out=noise[:, ::2])
+
+
 @pytest.mark.parametrize("scale", [1.0, 0.6])
 def test_tiled_df_remap_gives_the_same_frames_as_one_remap(rig_pair, scale):
     ff, df, model = rig_pair
@@ -346,8 +368,8 @@ def test_tiled_df_remap_gives_the_same_frames_as_one_remap(rig_pair, scale):
     tiled = stitching.Stitcher(model)
     whole = stitching.Stitcher(model)
     (x0, y0, x1, y1), m1, m2 = whole._tables["df"]
-    whole._df_tiles = [(m1, m2, whole._out[y0:y1, x0:x1])]
-    remapped = sum(t[2].shape[0] * t[2].shape[1] for t in tiled._df_tiles)
+    whole._df_tiles = [(m1, m2, (slice(y0, y1), slice(x0, x1)))]
+    remapped = sum(t[0].shape[0] * t[0].shape[1] for t in tiled._df_tiles)
     assert len(tiled._df_tiles) > 1 and remapped < 0.95 * (x1 - x0) * (y1 - y0)
     for k in range(3):
         a, b = tiled.stitch(ff, df), whole.stitch(ff, df)
