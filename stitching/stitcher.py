@@ -271,11 +271,13 @@ class Stitcher:
         ]
         # A frame composed straight into a new array (no copy of the stitcher's own) starts
         # with these rectangles zeroed: every pixel that neither a DF tile nor FF writes.
+        # Not capped at REMAP_MAX_ROWS (that suits remap, not a fill): fewer, taller ones.
         written = self._ffm.copy()
         for *_, (rows, cols) in self._df_tiles:
             written[rows, cols] = True
         self._unwritten = [
-            (slice(a, b), slice(c, d)) for a, b, c, d in cover(~written, REMAP_TILE_OVERHEAD_PX)
+            (slice(a, b), slice(c, d))
+            for a, b, c, d in cover(~written, REMAP_TILE_OVERHEAD_PX, max_rows=Hi)
         ]
         # Pixels of FF's remap buffer that show nothing (only when FF is remapped).
         self._ff_blank8 = np.ascontiguousarray(~self._ffm[fy0:fy1, fx0:fx1]).view(np.uint8)
