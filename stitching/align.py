@@ -147,7 +147,7 @@ class Aligner:
             prior = self._prior(inl.df, inl.ff, df_size, ff_size)
             if prior is not None:
                 inl = inl.subset(~prior.outliers(inl.df, inl.ff))
-                prior = self._prior(inl.df, inl.ff, df_size, ff_size, start=prior)
+                prior = self._prior(inl.df, inl.ff, df_size, ff_size)
             ff_mesh, df_mesh = self.warp.build(
                 inl.df, inl.ff, Hg, df_size, ff_size, df_valid, prior
             )
