@@ -73,13 +73,19 @@ class Aligner:
         return fitted
 
     def match(self, ff, df, ff_valid, df_valid) -> tuple[Matches, InlierSelection]:
-        """Stages 1-2: putative matches and the multi-homography inliers among them."""
-        ff_features = self.matcher.detect(ff, ff_valid)
-        return self._select(self._match(ff_features, df, df_valid))
+        """Stages 1-2 on one pair: putative matches and the multi-homography inliers among
+        them (the reference methods of ``bench align`` start from these)."""
+        view = (ff, df, ff_valid, df_valid)
+        return self._select(self._putative([self.matcher.detect(ff, ff_valid)], [view]))
 
-    def _match(self, ff_features, df, df_valid) -> Matches:
-        df_features = self.matcher.detect(df, df_valid)
-        return _enough(self.matcher.match_descriptors(*ff_features, *df_features))
+    def _putative(self, ff_features, views) -> Matches:
+        """The putative matches of every pair, FF's features given (they are reused)."""
+        return _enough(
+            _concat(
+                self.matcher.match_descriptors(*feat, *self.matcher.detect(d, dv))
+                for feat, (_, d, _, dv) in zip(ff_features, views, strict=True)
+            )
+        )
 
     def _select(self, matches: Matches) -> tuple[Matches, InlierSelection]:
         selection = self.inliers.select(matches.df, matches.ff)
@@ -126,13 +132,7 @@ class Aligner:
         df_size = (df.shape[1], df.shape[0])
 
         features = [self.matcher.detect(f, fv) for f, _, fv, _ in views]
-        matches = _enough(
-            _concat(
-                self.matcher.match_descriptors(*feat, *self.matcher.detect(d, dv))
-                for feat, (_, d, _, dv) in zip(features, views, strict=True)
-            )
-        )
-        matches, selection = self._select(matches)
+        matches, selection = self._select(self._putative(features, views))
         inl = matches.subset(selection.mask)
         Hg = fit_homography(inl.df, inl.ff)
         ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)

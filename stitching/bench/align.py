@@ -28,7 +28,7 @@ from ..images import read_image, valid_mask
 from ..integration import IntegratedWarp
 from ..mesh import MeshWarp
 
-#: Acceptance bounds of issues 2 and 14, printed beside the figures.
+#: The acceptance bounds, printed beside the figures.
 BOUNDS = {
     "rmse": 1.5,
     "p90": 2.0,

@@ -22,7 +22,7 @@ from .. import quality
 from ..align import align
 from ..errors import AlignmentError
 
-#: Seconds one pair may take, and each further pair (issue 14's speed bounds).
+#: Seconds one pair may take, and each further pair (the acceptance bounds).
 ONE_PAIR_S = 2.0
 PER_EXTRA_PAIR_S = 0.3
 

@@ -1,9 +1,10 @@
 """Named telepresence-robot head rigs: two cameras, the scene they look at, the robot body.
 
 Every rig has a forward-facing wide-angle camera (FF, 640x480) and a downward-facing fisheye
-(DF, 640x480) on a head 1.0-1.5 m above the floor. The first seven use the lens families the
-aligner's prior assumes (division-model FF, equidistant DF); the others use families it does
-not (Brown-Conrady, rational, Kannala-Brandt mappings and published calibrations). The
+(DF, 640x480) on a head 1.0-1.5 m above the floor. The first seven use the lens families of the
+lens prior's rotation-only start (division-model FF, equidistant DF); the others use families
+that the prior's models only approximate, rendered exactly (Brown-Conrady, rational,
+Kannala-Brandt mappings and published calibrations). The
 floor just ahead of the robot, at the bottom of the FF image, is also seen by the forward part
 of the DF (the overlap). Panorama rigs have both optical centres at one point (no parallax);
 room rigs have them 5-15 cm apart. Where the DF's full image circle would see far up the
@@ -121,7 +122,7 @@ def _rig(
     df_centre: tuple[float, float] = (0.0, 0.0),
     **mounting,
 ) -> Rig:
-    """A rig of the aligner's own assumed lens families (division FF, equidistant DF)."""
+    """A rig of the prior's rotation-only families (division FF, equidistant DF)."""
     return _lens_rig(
         name,
         scene,
@@ -306,7 +307,7 @@ _RIGS = [
 _KB = KannalaBrandtFisheye
 _BROWN = RadialTangentialLens
 
-# Rigs of lens families the aligner does not assume (issue 14): Brown-Conrady, rational and
+# Rigs of lens families the prior does not hold exactly: Brown-Conrady, rational and
 # fisheye-like wide FFs; equisolid, stereographic, orthographic-like and polynomial DFs;
 # principal points up to 3 % of the width off centre, pixel aspect up to 1.02; published
 # calibrations (docs/lenses.md); plain floors in the overlap.
