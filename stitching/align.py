@@ -28,6 +28,8 @@ MIN_INLIERS = 12
 MAX_RESIDUAL = 4.0
 #: Largest RMS (DF px) of the held-out error estimate (:meth:`Aligner.holdout`) we still trust.
 MAX_HOLDOUT = 3.0
+#: Least share of the correspondences a lens prior must map (into FF) to be used.
+MIN_PRIOR_REACH = 0.95
 #: The canvas may not exceed this many times the two input images' area together.
 MAX_CANVAS_FACTOR = 3.0
 
@@ -67,7 +69,12 @@ class Aligner:
         if not self.lens_prior:
             return None
         fitted = fit_lens_prior(df_pts, ff_pts, df_size, ff_size, start=start)
-        if fitted is None or (start is not None and fitted.rms > max(2.0, 1.5 * start.rms)):
+        if (
+            fitted is None
+            or (start is not None and fitted.rms > max(2.0, 1.5 * start.rms))
+            # A prior that has no image for many correspondences cannot guide the warp.
+            or np.isfinite(fitted.map(df_pts)).all(axis=1).mean() < MIN_PRIOR_REACH
+        ):
             # Dense flow on the robot's own body or on moving things can spoil a refit.
             return start
         return fitted
@@ -126,6 +133,15 @@ class Aligner:
         return model
 
     def _align(self, pairs: list[tuple[np.ndarray, np.ndarray]], started: float) -> AlignmentModel:
+        try:
+            return self._fitted(pairs, started)
+        except np.linalg.LinAlgError as exc:
+            raise AlignmentError(
+                f"the alignment is numerically degenerate ({exc}): the matches do not pin "
+                "down a warp; retry with a static, well-textured scene in the shared view"
+            ) from exc
+
+    def _fitted(self, pairs: list[tuple[np.ndarray, np.ndarray]], started: float) -> AlignmentModel:
         views = [(ff, df, valid_mask(ff), valid_mask(df)) for ff, df in pairs]
         ff, df, ff_valid, df_valid = views[0]
         ff_size = (ff.shape[1], ff.shape[0])

@@ -164,6 +164,9 @@ class IntegratedWarp:
             local = apply_homography(Hl, centres[supported])
         finite = np.isfinite(local).all(axis=1)
         supported, local = supported[finite], local[finite]
+        if prior is not None and len(supported) < 3:
+            # The prior places no vertex near FF: extend from the correspondences alone.
+            return self._extended(df_pts, ff_pts, grid, ff_size, df_valid, None)
         S = fit_similarity(centres[supported], local)
         similar = apply_homography(S, centres)
         known = np.zeros(len(centres), bool)
