@@ -279,6 +279,9 @@ def _generic_start(rotation_only: np.ndarray, family: str) -> np.ndarray:
 #: Side (DF px) of the squares the family choice holds out whole, and one in how many.
 VALIDATION_BLOCK = 48.0
 VALIDATION_SHARE = 4
+#: A flexible family is chosen only if its held-out error is under this share of the
+#: rotation-only model's.
+SIMPLER_UNLESS = 0.5
 
 
 def fit_lens_prior(
@@ -296,9 +299,10 @@ def fit_lens_prior(
     model is chosen by held-out error: the correspondences in one of VALIDATION_SHARE
     diagonal classes of VALIDATION_BLOCK px DF squares are held out, each candidate (the
     rotation-only start, and the "radial" and "angular" FF families refined from it) is
-    fitted to the rest, and the one that predicts the held-out squares best (capped RMS) is
-    fitted to all; its wrong matches (:meth:`LensPairPrior.outliers`) are then dropped and
-    it is refined again. A flexible model that the overlap does not pin down extrapolates
+    fitted to the rest, and the one that predicts the held-out squares best (capped RMS; a
+    flexible family only if it halves the rotation-only model's error) is fitted to all;
+    its wrong matches (:meth:`LensPairPrior.outliers`) are then dropped and it is refined
+    again. A flexible model that the overlap does not pin down extrapolates
     badly into the held-out squares, so the simpler model wins there. Returns None when the
     fit does not explain the data (RMS > 8 px).
     """
@@ -333,7 +337,8 @@ def _residual(p, df_pts, ff_pts, family) -> np.ndarray:
 
 
 def _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations) -> str:
-    """The candidate family with the least capped RMS error on the held-out squares."""
+    """The family that predicts the held-out squares best (capped RMS), the rotation-only
+    "division" unless a flexible one halves its error."""
     cell = np.floor(df_pts / VALIDATION_BLOCK).astype(int)
     held = (cell[:, 0] + 2 * cell[:, 1]) % VALIDATION_SHARE == 0
     if held.sum() < 10 or (~held).sum() < 20:
@@ -349,7 +354,10 @@ def _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations) -> str:
         family: _capped_rms(_residual(p, df_pts[held], ff_pts[held], family), cap=20.0)
         for family, p in scores.items()
     }
-    return min(errors, key=errors.get)
+    best = min(("radial", "angular"), key=errors.get)
+    # Parallax also shows as held-out error, and the flexible families can fit some of it
+    # and then extrapolate it: they must halve the simple model's error to be chosen.
+    return best if errors[best] < SIMPLER_UNLESS * errors["division"] else "division"
 
 
 def _accepted(params: np.ndarray, rms: float, family: str) -> LensPairPrior | None:
