@@ -8,8 +8,9 @@ two. Where the mask pyramid is exactly 1 (0) at every level the result is exactl
 blend only a band around the seam and copy the rest.
 
 The pyramids work in float32, or in int16 fixed point (``d`` in 1/``FIXED_STEPS`` grey
-levels): half the memory traffic, within 0.07 grey levels of float32 (the Stitcher's
-correction on room_odd35's 646x129 band: 0.76 instead of 0.91 ms).
+levels): half the memory traffic, within 0.07 grey levels of float32. The stitcher uses the
+fixed point, through :meth:`MultiBandBlender.correction` (its
+:class:`~stitching.stages.Blender` interface).
 """
 
 from __future__ import annotations
@@ -26,7 +27,11 @@ _WEIGHT_ONE = 1 << 14
 
 
 class MultiBandBlender:
-    """``bands`` pyramid levels below full resolution (OpenCV's stitcher uses 5)."""
+    """``bands`` pyramid levels below full resolution (OpenCV's stitcher uses 5).
+
+    The stitcher's :class:`~stitching.stages.Blender`: :meth:`correction`, :attr:`radius`
+    and :attr:`grid`; :meth:`blend` blends two whole images.
+    """
 
     def __init__(self, bands: int = 4):
         if not 1 <= bands <= 8:
@@ -35,7 +40,7 @@ class MultiBandBlender:
         self.radius = self._measure_radius()
 
     @property
-    def align(self) -> int:
+    def grid(self) -> int:
         """Box corners on multiples of this keep the pyramid grid fixed on the canvas."""
         return 1 << self.bands
 

@@ -78,7 +78,7 @@ def seam_steps(frame: np.ndarray, st: stitching.Stitcher, scene_grey: np.ndarray
     largest vertical step near there (what any correct rendering must show)."""
     g = grey(frame)
     seam = st.seam  # first DF row per canvas column (upright layout)
-    ox0, oy0, ox1, oy1 = st._overlap_box
+    ox0, oy0, ox1, oy1 = st.plan.overlap
     steps, natural = [], []
     for x in range(ox0 + 8, ox1 - 8, 3):
         y = int(seam[x])

@@ -7,6 +7,8 @@ sampled from one texture on the canvas, so they agree in the overlap like a perf
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -14,8 +16,10 @@ import pytest
 import stitching
 from stitching.mesh import MeshWarp
 from stitching.model import AlignmentModel
+from stitching.plan import RemapTile, region
 from stitching.quality import seam_jitter
-from stitching.stitcher import REMAP_MAX_ROWS, cover
+from stitching.seam import SeamPath
+from stitching.tiling import REMAP_MAX_ROWS, cover
 
 SIZE = (320, 240)
 
@@ -207,10 +211,76 @@ def test_out_parameter_and_fresh_arrays(model, pair):
     assert not np.shares_memory(st.stitch(*pair), own)
 
 
+class MiddleSeam:
+    """A seam finder that puts the seam through the middle row of the working grid."""
+
+    def __init__(self, allowed: np.ndarray):
+        self.rows, self.cols = allowed.shape
+
+    def find(self, ff: np.ndarray, df: np.ndarray) -> SeamPath:
+        middle = np.full(self.cols, self.rows // 2)
+        return SeamPath(middle, middle, 0.0)
+
+    def reset(self) -> None:
+        pass
+
+
+class HardCut:
+    """A blender that leaves the hard composite as it is."""
+
+    radius = 1
+    grid = 1
+
+    def correction(self, d: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return np.zeros_like(d)
+
+
+class HalfDF:
+    """An exposure compensator that halves DF and records what it was fed."""
+
+    def __init__(self):
+        self.fed = []
+
+    def update(self, ff_samples: np.ndarray, df_samples: np.ndarray) -> None:
+        self.fed.append((ff_samples, df_samples))
+
+    def apply(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        return cv2.convertScaleAbs(image, dst=out, alpha=0.5)
+
+    def reset(self) -> None:
+        self.fed.clear()
+
+
+def test_every_stage_is_replaceable(model, pair):
+    """Seam finder (a factory of the working grid), blender and exposure compensator are
+    passed in through their interfaces, and the frame is what they say."""
+    ff, df = pair
+    dark = (df // 3).astype(np.uint8)
+    compensator = HalfDF()
+    st = stitching.Stitcher(
+        model, seam_finder=MiddleSeam, blender=HardCut(), compensator=compensator
+    )
+    frame = st.stitch(ff, dark)
+    grid = st.plan.seam
+    cell_h = grid.cell[1]
+    row = grid.box[1] + (grid.shape[0] // 2) * cell_h + -(-cell_h // 2)
+    assert set(np.unique(st.seam)) == {row}
+    # No blend: the hard composite everywhere, DF halved by the compensator.
+    np.testing.assert_array_equal(frame, hard_composite(st, ff, dark))
+    half = cv2.convertScaleAbs(dark, alpha=0.5)
+    np.testing.assert_array_equal(st.warped("df", dark), model.warp("df", half))
+    # It was fed FF's samples, then DF's (three times darker), at the same overlap points.
+    ((ff_samples, df_samples),) = compensator.fed
+    assert ff_samples.shape == df_samples.shape and ff_samples.shape[1] == 3
+    assert ff_samples.mean() > 2.5 * df_samples.mean()
+    st.reset()
+    assert compensator.fed == []
+
+
 def test_ff_translation_is_copied_not_remapped(model):
     st = stitching.Stitcher(model)
-    assert st._ff_offset == (0, 0)
-    assert stitching.Stitcher(synthetic_model(transpose=True))._ff_offset is None
+    assert st.plan.ff.offset == (0, 0)
+    assert stitching.Stitcher(synthetic_model(transpose=True)).plan.ff.offset is None
 
 
 def test_temporal_term_keeps_the_seam_on_a_static_noisy_scene(model, scene):
@@ -235,12 +305,12 @@ def test_seam_avoids_a_strong_difference(model, scene):
     ff, df = render(model, scene, "ff"), render(model, scene, "df")
     st = stitching.Stitcher(model, temporal=False, exposure=False)
     st.stitch(ff, df)
-    (ox0, oy0, ox1, oy1) = st._overlap_box
+    (ox0, oy0, ox1, oy1) = st.plan.overlap
     cx = (ox0 + ox1) // 2
     y_seam = int(st.seam[cx])
     ghost = ff.copy()
-    sx, sy = st._ff_offset
-    fx0, fy0 = st._ff_rect[:2]
+    sx, sy = st.plan.ff.offset
+    fx0, fy0 = st.plan.ff.rect[:2]
     # A 40x12 block of high-contrast stripes on FF, centred on the seam's current place.
     x0, y0 = cx - 20 - fx0 + sx, y_seam - 6 - fy0 + sy
     stripes = np.where((np.arange(40) // 3) % 2, 255, 0).astype(np.uint8)
@@ -292,7 +362,7 @@ def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_mod
     w, h = carpark_model.canvas_size
     small = carpark_model.scaled_to((int(w * 0.7) & ~1, int(h * 0.7) & ~1))
     st = stitching.Stitcher(small)
-    assert st._ff_offset is None and st._ff_affine is not None
+    assert st.plan.ff.offset is None and st.plan.ff.affine is not None
     frame = st.stitch(ff, df)
     keep = outside(st.band, frame.shape[:2])
     np.testing.assert_array_equal(frame[keep], hard_composite(st, ff, df)[keep])
@@ -309,7 +379,7 @@ def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_mod
         },
         small.valid,
     )
-    assert stitching.Stitcher(model)._ff_affine is None
+    assert stitching.Stitcher(model).plan.ff.affine is None
 
 
 def test_cover_takes_every_true_pixel_in_few_rectangles():
@@ -319,13 +389,13 @@ def test_cover_takes_every_true_pixel_in_few_rectangles():
     for mask in (ring, rng.random((97, 61)) < 0.02, np.zeros((10, 10), bool)):
         rects = cover(mask, overhead_px=3000)
         covered = np.zeros_like(mask)
-        for y0, y1, x0, x1 in rects:
+        for x0, y0, x1, y1 in rects:
             assert 0 <= y0 < y1 <= mask.shape[0] and 0 <= x0 < x1 <= mask.shape[1]
             assert y1 - y0 <= REMAP_MAX_ROWS
             covered[y0:y1, x0:x1] = True
         assert not (mask & ~covered).any()
     rects = cover(ring, overhead_px=3000)
-    area = sum((y1 - y0) * (x1 - x0) for y0, y1, x0, x1 in rects)
+    area = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects)
     assert len(rects) < 40 and area < 0.9 * ring.shape[0] * ring.shape[1]
 
 
@@ -370,10 +440,11 @@ def test_tiled_df_remap_gives_the_same_frames_as_one_remap(rig_pair, scale):
         model = model.scaled_to((int(w * scale) & ~1, int(h * scale) & ~1))
     tiled = stitching.Stitcher(model)
     whole = stitching.Stitcher(model)
-    (x0, y0, x1, y1), m1, m2 = whole._tables["df"]
-    whole._df_tiles = [(m1, m2, (slice(y0, y1), slice(x0, x1)))]
-    remapped = sum(t[0].shape[0] * t[0].shape[1] for t in tiled._df_tiles)
-    assert len(tiled._df_tiles) > 1 and remapped < 0.95 * (x1 - x0) * (y1 - y0)
+    rect, m1, m2 = whole.plan.df_table
+    whole.plan = dataclasses.replace(whole.plan, df_tiles=(RemapTile(m1, m2, region(rect)),))
+    x0, y0, x1, y1 = rect
+    remapped = sum(t.map1.shape[0] * t.map1.shape[1] for t in tiled.plan.df_tiles)
+    assert len(tiled.plan.df_tiles) > 1 and remapped < 0.95 * (x1 - x0) * (y1 - y0)
     for k in range(3):
         a, b = tiled.stitch(ff, df), whole.stitch(ff, df)
         np.testing.assert_array_equal(a, b, err_msg=f"frame {k}")

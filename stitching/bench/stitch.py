@@ -27,7 +27,7 @@ from ..align import align
 from ..commands import size_arg
 from ..errors import AlignmentError
 from ..images import fit_size
-from ..stitcher import STAGES, Stitcher
+from ..stitcher import DEFAULT_TEMPORAL_WEIGHT, STAGES, Stitcher
 
 #: Acceptance bounds of issue 3.
 BOUNDS = {"ms_640": 6.0, "ratio": 2.5, "ms_1280": 20.0, "jitter": 1.0, "jitter_ratio": 1 / 3}
@@ -433,7 +433,7 @@ def add_command(bench_subparsers) -> None:
     p.add_argument(
         "--temporal-weight",
         type=float,
-        default=Stitcher.DEFAULT_TEMPORAL_WEIGHT,
+        default=DEFAULT_TEMPORAL_WEIGHT,
         help="eq. 14 weight per working row (default %(default)s)",
     )
     p.set_defaults(func=main)
