@@ -2,7 +2,7 @@
 
 The FF camera is the reference (it shows the people the operator talks to); the DF image is
 scaled by one gain (or, with ``per_channel=True``, one gain per channel: a white-balance
-difference too; ~0.3 ms more per 640x480 frame) so that both agree in the overlap. The gain is
+difference too, through a lookup table) so that both agree in the overlap. The gain is
 estimated on each frame from pixel pairs sampled in the overlap, robustly (pairs that disagree
 strongly -- a person seen by one camera only -- are dropped), and smoothed over time in the log
 domain with a bounded step per frame, so it follows a lighting change within about a second

@@ -11,6 +11,7 @@ the same rectangle as a numpy index, ``(rows, cols)`` slices.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -126,7 +127,7 @@ class SeamGrid:
 @dataclass(frozen=True, eq=False)
 class CompositingPlan:
     """What the stitcher does with every pixel of one model's internal canvas; see the module
-    docstring. Made by :meth:`for_model`."""
+    docstring. Made by :meth:`for_model`; its arrays are read-only."""
 
     layout: Layout
     #: The internal canvas, (height, width).
@@ -160,6 +161,9 @@ class CompositingPlan:
     #: Flat pixel indices into FF and DF of the overlap points the gain is measured at, None
     #: when there are too few.
     gain_samples: tuple[np.ndarray, np.ndarray] | None
+
+    def __post_init__(self):
+        _freeze(self)
 
     @classmethod
     def for_model(cls, model, blend_grid: int, seam_scale: float | None = None):
@@ -213,6 +217,19 @@ class CompositingPlan:
             tile_widths=tuple(w for w in BAND_TILE_WIDTHS if w < band_x[1] - band_x[0]),
             gain_samples=_gain_samples(model, full["ff"] & full["df"], sizes),
         )
+
+
+def _freeze(value) -> None:
+    """Every array in ``value`` (a plan, its parts, tuples and dicts of them) read-only."""
+    if isinstance(value, np.ndarray):
+        value.flags.writeable = False
+    elif isinstance(value, tuple | list):
+        for item in value:
+            _freeze(item)
+    elif isinstance(value, dict):
+        _freeze(tuple(value.values()))
+    elif dataclasses.is_dataclass(value):
+        _freeze(tuple(getattr(value, f.name) for f in dataclasses.fields(value)))
 
 
 def _reading(table, mask: np.ndarray, pixel: tuple[int, int]):

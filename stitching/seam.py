@@ -14,8 +14,8 @@ cheapest such path (a shortest path never turns back within a column).
 Per column the DP takes, for every row k, the best of the three moves from column i-1, then
 one sweep down (paths entering above and running down) and one sweep up (entering below): for
 e >= 0 that is the fixed point of eq. 10. It is a loop over every cell, compiled by numba: in
-numpy the per-column work is too small to pay for ~10 array calls per column (80 columns x
-~100 rows: 0.06 ms compiled, 0.95 ms as the best numpy formulation we had).
+numpy the per-column work is too small to pay for the ten or so array calls per column it
+takes there (the best numpy formulation was many times slower).
 """
 
 from __future__ import annotations
@@ -63,20 +63,20 @@ def _cheapest_path(e):
     C = np.empty((rows, cols))  # cheapest cost of a path leaving column i at row j
     entry = np.empty((rows, cols), np.int64)  # where that path entered column i
     came = np.empty((rows, cols), np.int64)  # and the row of column i-1 it came from
-    m = np.zeros(rows)
-    mk = np.full(rows, -1)
+    mk = np.full(rows, -1)  # per row of column i, the best row of column i-1 to enter from
     for i in range(cols):
-        if i:
-            for k in range(rows):
+        for k in range(rows):
+            best, arg = 0.0, -1  # column 0: a path may start at any row
+            if i:
                 best, arg = C[k, i - 1], k
-                if k > 0 and C[k - 1, i - 1] < best:
-                    best, arg = C[k - 1, i - 1], k - 1
-                if k + 1 < rows and C[k + 1, i - 1] < best:
-                    best, arg = C[k + 1, i - 1], k + 1
-                m[k], mk[k] = best, arg
-        for j in range(rows):
-            C[j, i] = m[j] + e[j, i]
-            entry[j, i] = j
+                above, below = max(k - 1, 0), min(k + 1, rows - 1)
+                if C[above, i - 1] < best:
+                    best, arg = C[above, i - 1], above
+                if C[below, i - 1] < best:
+                    best, arg = C[below, i - 1], below
+            mk[k] = arg
+            C[k, i] = best + e[k, i]
+            entry[k, i] = k
         for j in range(1, rows):  # entering above, running down
             c = C[j - 1, i] + e[j, i]
             if c < C[j, i]:
@@ -87,10 +87,7 @@ def _cheapest_path(e):
                 C[j, i], entry[j, i] = c, entry[j + 1, i]
         for j in range(rows):
             came[j, i] = mk[entry[j, i]]
-    j = 0
-    for r in range(1, rows):
-        if C[r, cols - 1] < C[j, cols - 1]:
-            j = r
+    j = np.argmin(C[:, cols - 1])  # the first of equal ends
     total = C[j, cols - 1]
     entries = np.empty(cols, np.int64)
     exits = np.empty(cols, np.int64)
@@ -105,8 +102,7 @@ def _cheapest_path(e):
 def _compiled_cheapest_path():
     """numba's compiled :func:`_cheapest_path`, cached on disk when there is a writable cache
     directory (numba refuses to define a cached function without one). numba is imported
-    here, not with the module: it costs ~100 MB per process, paid only by the processes that
-    find seams."""
+    here, not with the module: its memory is paid only by the processes that find seams."""
     import numba
 
     try:
@@ -124,8 +120,8 @@ class EnhancedDP:
         if rows < 1 or cols < 1:
             raise ValueError(f"seam grid must be at least 1x1, got {shape}")
         self.shape = (rows, cols)
-        # Compiled here, not on the first frame: ~1 s once per machine, then from numba's
-        # disk cache (~0.3 s per process).
+        # Compiled here, not on the first frame: once per machine, then loaded from numba's
+        # disk cache once per process.
         self._solve = _compiled_cheapest_path()
         self._solve(np.zeros((1, 1)))
 

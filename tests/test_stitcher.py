@@ -277,6 +277,15 @@ def test_every_stage_is_replaceable(model, pair):
     assert compensator.fed == []
 
 
+def test_the_plan_is_frozen(model):
+    plan = stitching.Stitcher(model).plan
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.overlap = None
+    for array in (plan.ff_mask, plan.df_tiles[0].map1, plan.seam.allowed, plan.ff.map1):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0, 0] = 0
+
+
 def test_ff_translation_is_copied_not_remapped(model):
     st = stitching.Stitcher(model)
     assert st.plan.ff.offset == (0, 0)
