@@ -48,7 +48,7 @@ TILE_OVERHEAD_PX = 5000
 
 
 class _Workspace:
-    """The arrays a stitcher writes frame after frame, allocated once for its plan."""
+    """The arrays a stitcher works in frame after frame, allocated once for its plan."""
 
     def __init__(self, plan: CompositingPlan):
         height, width = plan.shape

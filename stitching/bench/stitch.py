@@ -29,7 +29,7 @@ from ..errors import AlignmentError
 from ..images import fit_size
 from ..stitcher import DEFAULT_TEMPORAL_WEIGHT, STAGES, Stitcher
 
-#: Acceptance bounds of issue 3.
+#: The stitcher's acceptance bounds: ms per call, ratio to a full-canvas remap, jitter.
 BOUNDS = {"ms_640": 6.0, "ratio": 2.5, "ms_1280": 20.0, "jitter": 1.0, "jitter_ratio": 1 / 3}
 #: The stitch's ratio to the cache-friendly remap (the floor), on the demo rig at 640x480.
 FLOOR_RATIO = 2.5
@@ -88,20 +88,11 @@ class Row:
 
 def obstacle_frames(rig, n_frames: int, noise_sigma: float, seed: int):
     """The noisy moving-obstacle sequence of ``stitching.scenes`` as a list of (ff, df)."""
-    from .. import scenes
+    from ..scenes import moving_obstacle_sequence
 
-    seq = getattr(scenes, "moving_obstacle_sequence", None)
-    if seq is not None:
-        return list(seq(rig, n_frames=n_frames, noise_sigma=noise_sigma, seed=seed))
-    # Until the scenes package has it: a person-sized box crossing the floor ahead.
-    renderer = scenes.Renderer(rig)
-    rng = np.random.default_rng(seed)
-    frames = []
-    for i in range(n_frames):
-        y = -1.2 + 2.4 * i / max(1, n_frames - 1)
-        box = scenes.Box((1.0, y), (0.4, 0.4, 1.7))
-        frames.append(renderer.render(obstacles=[box], noise_sigma=noise_sigma, rng=rng))
-    return frames
+    return list(
+        moving_obstacle_sequence(rig, n_frames=n_frames, noise_sigma=noise_sigma, seed=seed)
+    )
 
 
 def _resize(pair, size):
@@ -356,11 +347,9 @@ def offline(frames: int, rig_name: str, min_fps: float = 30.0) -> bool:
     stitching and encode. Prints fps; True when it reaches ``min_fps``.
     """
     import tempfile
-    import time
     from pathlib import Path
 
     from .. import commands
-    from ..align import align
     from ..scenes import RIGS, turning_sequence
     from ..video import VideoWriter
 
