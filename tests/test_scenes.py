@@ -387,6 +387,27 @@ def test_noise_and_gain(pairs):
 # ---------------------------------------------------------------------------- renderer
 
 
+def test_render_pair_is_the_renderers_views_before_exposure():
+    """render_pair's images and depths are the public views of the renderer it is given
+    (parallel or not), exposed and noised after; its truth is cast against scene_tables."""
+    rig = RIGS["room_a"]
+    pose = Pose(x=0.2, heading=0.1)
+    person = Box((1.2, 0.0), (0.5, 0.5, 1.7), label=LABEL_PERSON)
+    with Renderer(rig, parallel=True) as r:
+        ff_view, df_view = r.render_views(pose, [person])
+        pair = render_pair(rig, pose, obstacles=[person], renderer=r)
+        tables = r.scene_tables(pose, [person])
+    assert np.array_equal(pair.ff, ff_view.image) and np.array_equal(pair.df, df_view.image)
+    shown = pair.df_valid
+    assert np.array_equal(pair.df_depth[shown], df_view.hits.t[shown].astype(np.float32))
+    assert (pair.df_label == LABEL_PERSON).any()
+    # room, scene boxes, the obstacle and the robot's body
+    assert len(tables) == 1 + len(rig.scene.boxes) + 1 + len(rig.body)
+    noisy = render_pair(rig, pose, obstacles=[person], noise_sigma=2.0, seed=4, renderer=r)
+    assert not np.array_equal(noisy.ff, pair.ff)
+    assert np.array_equal(noisy.truth_ff, pair.truth_ff)
+
+
 @pytest.mark.slow
 def test_renderer_matches_render_pair_and_culling_is_exact(pairs, monkeypatch):
     rig = RIGS["room_a"]

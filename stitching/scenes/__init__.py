@@ -21,6 +21,11 @@ Conventions (all modules):
 - lengths in metres, angles in radians unless a name ends in ``_deg``; noise in grey levels
   (0-255 scale), gains are exposure factors.
 
+Modules: ``geometry`` (poses, boxes, labels), ``lenses``, ``rigs`` and ``camera`` (the
+cameras), ``room``, ``panorama`` and ``assets`` (the scenes and their texture atlas),
+``raycast``, ``texture`` and ``render`` (the renderer: ray casting, texture sampling, the
+two views), ``truth`` (``render_pair``: the ground truth), ``sequences``, ``preview``.
+
 Scenes: a panorama at infinity (both optical centres at one point: no parallax, the truth
 is the pure rotation mapping) or a photo-textured box room with box obstacles (centres 5-15
 cm apart: parallax). Rendering is anti-aliased by per-pixel mip-level selection from each
@@ -44,10 +49,11 @@ from .geometry import (
 )
 from .lenses import DivisionLens, EquidistantFisheye, KannalaBrandtFisheye, RadialTangentialLens
 from .panorama import PanoramaScene
-from .render import RenderedPair, Renderer, render_pair
+from .render import Renderer
 from .rigs import RIGS, Camera, Rig
 from .room import RoomScene
 from .sequences import moving_obstacle_path, moving_obstacle_sequence, turning_sequence
+from .truth import RenderedPair, render_pair
 
 __all__ = [
     "LABEL_BODY",

@@ -132,7 +132,7 @@ class Box:
     x, y, z before the yaw; ``yaw_deg``: turn about z (counter-clockwise seen from above).
     ``texture``: name of a shipped photo printed around the sides (and, centre-cropped, on
     the top); ``colour``: flat BGR colour used when ``texture`` is None (robot parts).
-    ``label``: what the truth maps call it (see ``render.LABEL_*``).
+    ``label``: what the truth maps call it (the ``LABEL_*`` codes above).
     """
 
     centre: tuple[float, float]

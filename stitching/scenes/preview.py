@@ -12,8 +12,8 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
-from .render import render_pair
 from .rigs import RIGS
+from .truth import render_pair
 
 __all__ = ["contact_sheet"]
 

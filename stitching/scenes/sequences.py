@@ -13,8 +13,9 @@ from collections.abc import Iterator
 import numpy as np
 
 from .geometry import LABEL_PERSON, Box, Pose
-from .render import Renderer, render_pair
+from .render import Renderer
 from .rigs import Rig
+from .truth import render_pair
 
 __all__ = [
     "moving_obstacle_path",
