@@ -189,6 +189,8 @@ class DPSeamFinder:
     ``allowed`` (rows, cols) bool marks the working-resolution pixels inside the overlap.
     Columns with no allowed pixel cost nothing (the seam is free there). ``temporal_weight`` is
     the penalty per row of distance to the previous frame's seam (0 turns eq. 14 off).
+    The stitcher's default :class:`~stitching.stages.SeamFinder`, made once per model from
+    the model's working grid (``allowed``).
     """
 
     def __init__(
@@ -208,16 +210,17 @@ class DPSeamFinder:
     def reset(self) -> None:
         self.previous = None
 
-    def cost(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        e = gradient_cost(a, b, self.allowed, self.difference_weight)
+    def cost(self, ff: np.ndarray, df: np.ndarray) -> np.ndarray:
+        """e of eqs. 11-14 on the working grid: gradients, free columns, temporal term."""
+        e = gradient_cost(ff, df, self.allowed, self.difference_weight)
         if self.free_columns.any():
             e[:, self.free_columns] = 0.0
         if self.temporal_weight > 0 and self.previous is not None:
             e += temporal_penalty(self.previous, e.shape[0], self.temporal_weight)
         return e
 
-    def find(self, a: np.ndarray, b: np.ndarray) -> SeamPath:
-        """The seam between grey working-resolution overlap images ``a`` (FF) and ``b`` (DF)."""
-        path = self._dp.solve(self.cost(a, b))
+    def find(self, ff: np.ndarray, df: np.ndarray) -> SeamPath:
+        """The seam between FF's and DF's grey working-resolution overlap images."""
+        path = self._dp.solve(self.cost(ff, df))
         self.previous = path
         return path

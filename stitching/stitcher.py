@@ -160,9 +160,10 @@ class Stitcher:
         seam_rows = self._find_seam(ff_warped, canvas)
         ends.append(clock())
         band = self._band(seam_rows)
-        self._compose_ff(ff_warped, canvas, band[1])
+        _, band_top, _, band_bottom = band
+        self._compose_ff(ff_warped, canvas, band_top)
         ends.append(clock())
-        if band[3] > band[1]:
+        if band_bottom > band_top:
             self._blend(ff_warped, canvas, seam_rows, band)
         self.band = self.plan.layout.rect_to_model(band, self.plan.shape[0])
         ends.append(clock())
