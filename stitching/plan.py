@@ -175,13 +175,7 @@ class CompositingPlan:
             raise ValueError(f"seam_scale must be in (0, 1], got {seam_scale}")
         sizes = {n: tuple(model.image_size(n)) for n in ("ff", "df")}
         tables = {n: model.tables(n) for n in ("ff", "df")}
-        width, height = model.canvas_size
-        full = {}
-        for n, t in tables.items():
-            m = np.zeros((height, width), bool)
-            x0, y0, x1, y1 = t.roi
-            m[y0:y1, x0:x1] = t.mask
-            full[n] = m
+        full = {n: model.coverage_mask(n) for n in ("ff", "df")}
         layout = Layout.of(full["ff"], full["df"])
         ff_mask = layout.to_internal(full["ff"])
         df_mask = layout.to_internal(full["df"])

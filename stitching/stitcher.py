@@ -111,7 +111,6 @@ class Stitcher:
         seam_finder: SeamFinderFactory | None = None,
     ):
         self.model = model
-        self.canvas_size = tuple(model.canvas_size)
         self.blender = blender or MultiBandBlender(bands or DEFAULT_BANDS)
         self.compensator = (compensator or GainCompensator(gain_smoothing)) if exposure else None
         self.plan = CompositingPlan.for_model(model, self.blender.grid, seam_scale)
