@@ -251,8 +251,8 @@ class Stitcher:
     def _warp(self, ff: np.ndarray, canvas: np.ndarray) -> np.ndarray:
         """DF remapped into ``canvas``; returns FF warped over its rect."""
         source = self._work.df_source
-        for map1, map2, tile in self.plan.df_tiles:
-            dst = canvas[tile]
+        for map1, map2, region in self.plan.df_tiles:
+            dst = canvas[region]
             cv2.remap(source, map1, map2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
         return self.plan.ff.apply(ff, self._work.ff)
 
@@ -291,7 +291,8 @@ class Stitcher:
 
     def _band(self, seam_rows: np.ndarray) -> Rect:
         """The rows the blend can change, from the seam's top minus the blend radius (on the
-        blender's grid) to its bottom plus the radius, over the band's columns."""
+        blender's grid) to its bottom plus the radius, over the band's columns (an empty
+        rectangle at the canvas's bottom without an overlap)."""
         height = self.plan.shape[0]
         if self.plan.overlap is None:
             return (0, height, 0, height)
