@@ -364,9 +364,9 @@ def test_a_model_scaled_to_the_video_size_stitches_what_a_resize_would_show(carp
 
 def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_model, carpark):
     """FF scaled to the video (or in a transposed layout) is an affine map: warpAffine
-    samples it as the remap tables do up to their 1/32 px steps (a grey level or two on
-    sharp edges), and the frame outside the band is still exactly the stitcher's warped
-    images. A bent FF mesh is not affine."""
+    samples it as the remap tables do up to their 1/32 px steps (a grey level or two, more
+    only beside a sharp step of the image), and the frame outside the band is still exactly
+    the stitcher's warped images. A bent FF mesh is not affine."""
     ff, df = carpark
     w, h = carpark_model.canvas_size
     small = carpark_model.scaled_to((int(w * 0.7) & ~1, int(h * 0.7) & ~1))
@@ -375,8 +375,19 @@ def test_an_affine_ff_is_warped_by_warp_affine_and_matches_its_table(carpark_mod
     frame = st.stitch(ff, df)
     keep = outside(st.band, frame.shape[:2])
     np.testing.assert_array_equal(frame[keep], hard_composite(st, ff, df)[keep])
-    diff = np.abs(st.warped("ff", ff).astype(int) - small.warp("ff", ff).astype(int))
-    assert np.mean(diff <= 1) > 0.995 and diff.max() <= 4
+    reference = small.warp("ff", ff).astype(int)
+    diff = np.abs(st.warped("ff", ff).astype(int) - reference)
+    # Each sampler rounds positions to 1/32 px, so the two may sample 1/16 px apart: at most
+    # 1/16 of the largest step to a neighbour (rounded up to a grey level), plus one grey
+    # level of rounding.
+    step = np.zeros_like(reference)
+    for axis in (0, 1):
+        jump = np.abs(np.diff(reference, axis=axis))
+        pad = [(0, 0)] * 3
+        for side in ((1, 0), (0, 1)):
+            pad[axis] = side
+            step = np.maximum(step, np.pad(jump, pad))
+    assert np.mean(diff <= 1) > 0.995 and (diff <= 1 + np.ceil(step / 16)).all()
 
     bent = small.warps["ff"].vertices.copy()
     bent[..., 1] += 3.0 * np.sin(bent[..., 0] / 40.0)
