@@ -32,8 +32,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from ..clients import offer_without_candidates
 from . import serve as bench_serve
-from .clients import offer_without_candidates
 
 TOKEN = "bench-safety-token"
 DEADMAN_S = 0.3

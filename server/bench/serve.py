@@ -32,8 +32,8 @@ import numpy as np
 
 from stitching.commands import size_arg
 
+from ..clients import CHROMIUM, CHROMIUM_FLAGS
 from ..stats import percentiles
-from .clients import CHROMIUM, CHROMIUM_FLAGS
 
 TARGET_FPS = 30.0
 #: "30 fps sustained": outside the realignment window, the mean presented rate is at least

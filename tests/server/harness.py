@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import httpx
 import pytest
 
-from server.bench.clients import CHROMIUM, CHROMIUM_FLAGS
+from server.clients import CHROMIUM, CHROMIUM_FLAGS
 
 __all__ = ["CHROMIUM", "CHROMIUM_FLAGS"]
 

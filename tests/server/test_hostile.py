@@ -26,7 +26,7 @@ import httpx
 import pytest
 import websockets
 
-from server.bench.clients import offer_without_candidates
+from server.clients import offer_without_candidates
 
 from .harness import file_server, free_port, wait_for
 
