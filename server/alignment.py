@@ -14,23 +14,22 @@ import asyncio
 import contextlib
 import json
 import logging
-import multiprocessing as mp
 import shutil
-import signal
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from .atomic import replace_atomically
+from .child import Channel, ChildFailed, ChildProcess, reason, serve
 from .pairing import Pairer, describe_down
 from .worker import WorkerClient
+from .worker.protocol import ModelReport
 
 log = logging.getLogger(__name__)
 
@@ -55,78 +54,71 @@ def process_size(size: tuple[int, int], width: int) -> tuple[int, int]:
     return width, max(2, int(round(h * width / w / 2)) * 2)
 
 
+FramePair = tuple[np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class AlignRequest:
+    """service -> alignment process: align these pairs at ``width``, save the model to
+    ``path``."""
+
+    pairs: list[FramePair]
+    width: int
+    path: str
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """alignment process -> service: :func:`align_and_save`'s description of the model, or
+    ``{"error": ...}``."""
+
+    result: dict[str, Any]
+
+
 class AlignProcess:
-    """``stitching.align`` in a process of its own (daemonic: it ends with the
-    service), started ahead of the first job so that a realignment does not wait for Python
-    to start and import OpenCV; restarted if it dies. ``run`` blocks: call it in a thread."""
+    """``stitching.align`` in a process of its own (daemonic: it ends with the service),
+    started ahead of the first job so that a realignment does not wait for Python to start
+    and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
+    thread."""
 
     def __init__(self) -> None:
-        self._ctx = mp.get_context("spawn")
-        self._proc: mp.process.BaseProcess | None = None
-        self._conn: Connection | None = None
+        self._child = ChildProcess(_align_main, "telestitch-align")
         self._lock = threading.Lock()
 
-    def _ensure(self) -> Connection:
-        if self._proc is None or not self._proc.is_alive() or self._conn is None:
-            if self._conn is not None:
-                self._conn.close()
-            parent, child = self._ctx.Pipe()
-            self._proc = self._ctx.Process(
-                target=_align_main, args=(child,), name="telestitch-align", daemon=True
-            )
-            self._proc.start()
-            child.close()
-            self._conn = parent
-        return self._conn
+    def _ensure(self) -> None:
+        if not self._child.alive:
+            self._child.start()
 
     def warm(self) -> None:
         with self._lock:
-            self._ensure()
+            try:
+                self._ensure()
+            except ChildFailed as exc:  # the first job tries again
+                log.warning("the alignment process did not start: %s", exc)
 
     def run(self, pairs: list[FramePair], width: int, path: str) -> dict[str, Any]:
         with self._lock:
-            conn = self._ensure()
             try:
-                conn.send((pairs, width, path))
-                return conn.recv()
-            except (EOFError, OSError) as exc:
-                self._conn = None
-                code = self._proc.exitcode if self._proc is not None else None
-                return {"error": f"the alignment process died (exit code {code}): {exc}"}
+                self._ensure()
+                return self._child.call(AlignRequest(pairs, width, path)).result
+            except ChildFailed as exc:
+                return {"error": f"the alignment process died: {exc}"}
 
     def close(self) -> None:
-        proc, conn = self._proc, self._conn
-        self._proc = self._conn = None
-        if conn is not None:
-            with contextlib.suppress(Exception):
-                conn.send(None)
-            conn.close()
-        if proc is not None:
-            proc.join(timeout=1)
-            if proc.is_alive():
-                proc.kill()
-                proc.join(timeout=2)
+        self._child.stop()
 
 
-def _align_main(conn: Connection) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
+def _align_main(channel: Channel) -> None:
     import stitching  # noqa: F401 - imported ahead of the first job
 
-    while True:
+    def align(request: AlignRequest) -> AlignResult:
         try:
-            job = conn.recv()
-        except (EOFError, OSError, KeyboardInterrupt):
-            return
-        if job is None:
-            return
-        try:
-            result = align_and_save(*job)
+            return AlignResult(align_and_save(request.pairs, request.width, request.path))
         except Exception as exc:  # a bug, not an AlignmentError: report it all the same
-            result = {"error": f"{type(exc).__name__}: {exc}"}
-        conn.send(result)
+            return AlignResult({"error": reason(exc)})
 
-
-FramePair = tuple[np.ndarray, np.ndarray]
+    channel.ready()
+    serve(channel, align)
 
 
 def align_and_save(pairs: list[FramePair], width: int, path: str) -> dict[str, Any]:
@@ -277,8 +269,8 @@ class AlignmentManager:
             meta = json.loads((self.state_dir / MODEL_INFO).read_text())
         model_id = str(meta.get("id") or f"saved-{int(self.model_path.stat().st_mtime)}")
         report = await asyncio.wrap_future(self.worker.load_model(model_id, path))
-        if not report.get("ok"):
-            log.warning("the saved model %s was refused: %s", path, report.get("error"))
+        if not report.ok:
+            log.warning("the saved model %s was refused: %s", path, report.error)
             return False
         self.current = {
             "id": model_id,
@@ -331,15 +323,19 @@ class AlignmentManager:
         old = self.current
         if old is None or self.worker.status()["model_id"] != job.id:
             return
+        report = await self._swap_in(old["id"], old["path"])
+        if not report.ok:
+            log.error("could not go back to the model %s: %s", old["id"], report.error)
+
+    async def _swap_in(self, model_id: str, path: str) -> ModelReport:
+        """The worker's report on loading and checking the model (a refusal after
+        ``CHECK_TIMEOUT_S``)."""
         try:
-            report = await asyncio.wait_for(
-                asyncio.wrap_future(self.worker.load_model(old["id"], old["path"])),
-                CHECK_TIMEOUT_S,
+            return await asyncio.wait_for(
+                asyncio.wrap_future(self.worker.load_model(model_id, path)), CHECK_TIMEOUT_S
             )
         except TimeoutError:
-            report = {"ok": False, "error": "the stitching worker did not load it in time"}
-        if not report.get("ok"):
-            log.error("could not go back to the model %s: %s", old["id"], report.get("error"))
+            return ModelReport(model_id, False, "the stitching worker did not load it in time")
 
     async def _collect(self, job: RealignJob) -> list[FramePair] | None:
         """``job.frames`` complete pairs, one every ``seconds / (frames - 1)`` (each a pair
@@ -380,18 +376,12 @@ class AlignmentManager:
             return self._fail(job, result["error"])
         job.stats = result["stats"]
         job.state = "checking"
-        try:
-            report = await asyncio.wait_for(
-                asyncio.wrap_future(self.worker.load_model(job.id, str(candidate))),
-                CHECK_TIMEOUT_S,
-            )
-        except TimeoutError:
-            report = {"ok": False, "error": "the stitching worker did not load it in time"}
-        if not report.get("ok"):
+        report = await self._swap_in(job.id, str(candidate))
+        if not report.ok:
             await self._revert(job)
             with contextlib.suppress(OSError):
                 candidate.unlink()
-            return self._fail(job, f"the new model was refused: {report.get('error')}")
+            return self._fail(job, f"the new model was refused: {report.error}")
         try:
             await asyncio.to_thread(self._save, job, candidate)
         except OSError as exc:

@@ -4,17 +4,18 @@ from the pose it is sent, into shared memory."""
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing as mp
-import signal
 import time
-from multiprocessing.connection import Connection
-from multiprocessing.shared_memory import SharedMemory
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from . import child
+from .child import Channel, ChildFailed, ChildProcess, Failed, SharedBlock
+
 DEFAULT_RIG = "pano_level"
+START_TIMEOUT_S = 120.0
+RENDER_TIMEOUT_S = 10.0
 
 
 def rig_names() -> list[str]:
@@ -23,9 +24,29 @@ def rig_names() -> list[str]:
     return list(RIGS)
 
 
-def _serve(conn: Connection, shm_name: str, rig: str, size: tuple[int, int]) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
-    shm = SharedMemory(name=shm_name)  # owned by the service process (shared tracker)
+@dataclass(frozen=True)
+class Render:
+    """service -> renderer: the pose to render the two views from."""
+
+    x: float
+    y: float
+    heading: float
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """renderer -> service: both views are in shared memory."""
+
+    ms: float
+
+
+def _views(buf: memoryview, size: tuple[int, int]) -> list[np.ndarray]:
+    w, h = size
+    return [child.array(buf, i * w * h * 3, (h, w, 3)) for i in range(2)]
+
+
+def _render_main(channel: Channel, shm_name: str, rig: str, size: tuple[int, int]) -> None:
+    shm = child.attach(shm_name)
     try:
         from stitching.scenes import RIGS, Pose, Renderer
 
@@ -33,32 +54,25 @@ def _serve(conn: Connection, shm_name: str, rig: str, size: tuple[int, int]) -> 
             raise ValueError(f"unknown demo rig {rig!r}: choose one of {', '.join(RIGS)}")
         renderer = Renderer(RIGS[rig])
     except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        channel.send(Failed(child.reason(exc)))
         return
     w, h = size
-    n = w * h * 3
-    views = [np.frombuffer(shm.buf, np.uint8, n, i * n).reshape(h, w, 3) for i in range(2)]
-    conn.send(("ready", None))
+    views = _views(shm.buf, size)
+
+    def render(message: Render) -> Rendered:
+        t0 = time.perf_counter()
+        images = renderer.render(Pose(x=message.x, y=message.y, heading=message.heading))
+        for view, image in zip(views, images, strict=True):
+            if image.shape[:2] != (h, w):
+                image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+            np.copyto(view, image)
+        return Rendered((time.perf_counter() - t0) * 1000.0)
+
+    channel.ready()
     try:
-        while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                return
-            if msg is None:
-                return
-            x, y, heading = msg
-            t0 = time.perf_counter()
-            images = renderer.render(Pose(x=x, y=y, heading=heading))
-            for view, image in zip(views, images, strict=True):
-                if image.shape[:2] != (h, w):
-                    image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-                np.copyto(view, image)
-            conn.send(("frame", (time.perf_counter() - t0) * 1000.0))
+        child.serve(channel, render)
     finally:
-        del views
-        with contextlib.suppress(BufferError, OSError):
-            shm.close()
+        child.detach(shm)  # the process ends next: the views need not go first
 
 
 class DemoRenderer:
@@ -68,54 +82,24 @@ class DemoRenderer:
         self.rig = rig or DEFAULT_RIG
         self.size = size
         self.last_ms = 0.0
-        ctx = mp.get_context("spawn")
-        self._shm = SharedMemory(create=True, size=2 * size[0] * size[1] * 3)
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_serve,
-            args=(child, self._shm.name, self.rig, size),
-            name="telestitch-demo",
-            daemon=True,
-        )
-        self._proc.start()
-        child.close()
+        self._shm = SharedBlock(2 * size[0] * size[1] * 3)
+        self._child = ChildProcess(_render_main, "telestitch-demo")
         try:
-            if not self._conn.poll(120):
-                raise RuntimeError("the demo renderer did not start")
-            kind, payload = self._conn.recv()
-        except (EOFError, OSError) as exc:
-            self.close()
-            raise RuntimeError(f"the demo renderer died: {exc}") from None
+            self._child.start(self._shm.name, self.rig, size, timeout=START_TIMEOUT_S)
         except BaseException:
-            self.close()
+            self._shm.close()
             raise
-        if kind != "ready":
-            self.close()
-            raise RuntimeError(payload)
 
     def render(self, pose: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-        self._conn.send(tuple(float(v) for v in pose))
-        if not self._conn.poll(10):
-            raise RuntimeError("the demo renderer hangs")
-        kind, payload = self._conn.recv()
-        self.last_ms = payload
-        w, h = self.size
-        n = w * h * 3
-        return tuple(  # type: ignore[return-value]
-            np.frombuffer(self._shm.buf, np.uint8, n, i * n).reshape(h, w, 3).copy()
-            for i in range(2)
-        )
+        x, y, heading = (float(v) for v in pose)
+        try:
+            rendered = self._child.call(Render(x, y, heading), RENDER_TIMEOUT_S)
+        except ChildFailed as exc:
+            raise RuntimeError(f"the demo renderer: {exc}") from None
+        self.last_ms = rendered.ms
+        ff, df = (view.copy() for view in _views(self._shm.buf, self.size))
+        return ff, df
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._conn.send(None)
-        self._proc.join(timeout=2)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(timeout=2)
-        with contextlib.suppress(Exception):
-            self._conn.close()
-        with contextlib.suppress(Exception):
-            self._shm.close()
-        with contextlib.suppress(Exception):
-            self._shm.unlink()
+        self._child.stop()
+        self._shm.close()

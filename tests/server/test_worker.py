@@ -91,7 +91,7 @@ def _next(client, after: int, timeout: float = 30, mode: str | None = None) -> O
 def _use(client, model_id: str, path) -> OutputFrame:
     """Load the model file ``path`` as ``model_id``; its first stitched frame."""
     report = client.load_model(model_id, str(path)).result(timeout=60)
-    assert report["ok"], report
+    assert report.ok, report
     frame = _next(client, client.frames[-1].seq, mode="stitched")
     assert frame.model_id == model_id
     return frame
@@ -173,7 +173,7 @@ def test_a_bad_model_is_refused_and_the_old_one_kept(client, tmp_path, carpark_m
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a model")
     report = client.load_model("bad", str(bad)).result(timeout=60)
-    assert not report["ok"] and "not a telestitch alignment model" in report["error"]
+    assert not report.ok and "not a telestitch alignment model" in report.error
     frame = _next(client, client.frames[-1].seq, mode="stitched")
     assert frame.model_id == "m1"
 
@@ -240,7 +240,7 @@ def test_the_feeder_survives_any_exception_and_restarts_the_worker(rig):
 def test_a_load_given_up_on_does_not_stay_in_use(client, carpark_model_file):
     """A realignment whose check timed out gives its load up; the worker swaps that model in
     all the same, and then the client has it go back to the model in use."""
-    assert client.load_model("kept", str(carpark_model_file)).result(timeout=60)["ok"]
+    assert client.load_model("kept", str(carpark_model_file)).result(timeout=60).ok
     client.load_model("late", str(carpark_model_file))
     client.cancel_load("late")
 
