@@ -8,12 +8,12 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
-from fastapi.responses import RedirectResponse, Response
+from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi.responses import FileResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 
+from .control import api as control
 from .control.access import GuardMiddleware, Refused
-from .control.api import router as control_router
 from .metrics import Metrics
 from .routes import realign, status, webrtc
 from .routes.status import Snapshots
@@ -24,29 +24,54 @@ log = logging.getLogger(__name__)
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
+#: The pages' routes besides the static files (which take every path left).
+pages = APIRouter(include_in_schema=False)
+#: Without ``web/``: the API's documentation at ``/``.
+no_pages = APIRouter(include_in_schema=False)
+
 
 def web_dir(settings: Settings) -> Path | None:
     d = settings.web_dir or WEB_DIR
     return d if d.is_dir() else None
 
 
+@pages.get("/gui")
+async def gui(request: Request) -> FileResponse:
+    static = web_dir(request.app.state.settings)
+    page = None if static is None else static / "gui.html"
+    if page is None or not page.is_file():
+        raise HTTPException(404, "this installation has no GUI page")
+    return FileResponse(page)
+
+
+@no_pages.get("/")
+async def root() -> RedirectResponse:
+    return RedirectResponse("/docs")
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Starts and stops the service (cameras, worker, alignment, teleoperation)."""
+    svc: Service = app.state.service
+    await svc.start()
+    try:
+        yield
+    finally:
+        await svc.stop()
+        svc.snapshots.close()
+
+
+async def refused(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, Refused)
+    return exc.response()
+
+
 def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
-    """The app; its lifespan starts and stops the service (cameras, worker, alignment,
-    teleoperation). The routes come before the static files of ``web/``, which take every
-    path left."""
+    """The app for ``service`` (made from ``settings`` if not given). The routes come
+    before the static files of ``web/``."""
     svc = service or Service(settings)
     svc.metrics = Metrics(svc)
     svc.snapshots = Snapshots()
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await svc.start()
-        try:
-            yield
-        finally:
-            await svc.stop()
-            svc.snapshots.close()
-
     app = FastAPI(
         title="telestitch",
         description="One live FDF video from a robot's forward wide-angle and downward fisheye "
@@ -56,24 +81,15 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     )
     app.state.service = svc
     app.state.settings = settings
-    # Every request passes the token, Host, origin and body checks first.
+    # Host, body size, origin and content type are checked before a route reads anything.
     app.add_middleware(GuardMiddleware, guard=svc.teleop.hub.guard)
-
-    @app.exception_handler(Refused)
-    async def refused(request: Request, exc: Refused) -> Response:
-        return exc.response()
-
-    for area in (status, realign, webrtc):
-        app.include_router(area.router)
+    app.add_exception_handler(Refused, refused)
+    for router in (status.probes, status.router, realign.router, webrtc.router, control.router):
+        app.include_router(router)
+    app.include_router(pages)
     static = web_dir(settings)
-    app.include_router(control_router(svc.teleop, static))
-
     if static is not None:
         app.mount("/", StaticFiles(directory=static, html=True), name="web")
     else:
-
-        @app.get("/", include_in_schema=False)
-        async def root() -> RedirectResponse:
-            return RedirectResponse("/docs")
-
+        app.include_router(no_pages)
     return app

@@ -1,19 +1,18 @@
 """Who may do what (docs/security.md): the token, the Host allow-list, the same-origin rule,
 the backoff after wrong tokens, and the request-body cap, for HTTP and the control socket.
 
-:class:`AccessGuard` holds the rules; :class:`GuardMiddleware` applies them to every request
-before FastAPI sees it, so that an endpoint added later is covered without doing anything:
+:class:`AccessGuard` holds the rules. :class:`GuardMiddleware` applies those that must come
+before FastAPI reads a body, to every request, so that an endpoint added later is covered
+without doing anything:
 
 - any Host header that is not allowed: 403 (DNS rebinding: an attacker's name resolving to
   this robot);
 - a body over ``MAX_BODY_BYTES``: 413, before it is read;
-- every call that is not a read (anything but GET/HEAD/OPTIONS): same origin, JSON (never a
-  form or ``text/plain``, which another site's page may POST without a preflight) and, with
-  a token set, the token in the ``X-Telestitch-Token`` header. Only ``POST
-  /api/webrtc/offer`` is a call that merely watches;
-- with ``view_requires_token``, every read under ``/api/`` and ``/metrics`` too, but for
-  ``/api/health`` and ``/api/clock`` (a probe and a clock tell a stranger nothing).
+- every call that is not a read (anything but GET/HEAD/OPTIONS): same origin and JSON (never
+  a form or ``text/plain``, which another site's page may POST without a preflight).
 
+The token is each route's own declaration (``server.routes``: ``Depends(operator)`` for a
+change, ``Depends(viewer)`` for watching, which needs it only with ``view_requires_token``).
 The control socket checks its Origin, caps and token itself (``server/control/api.py``): a
 browser cannot put a header on a websocket, so the token comes in its first message.
 """
@@ -42,10 +41,6 @@ log = logging.getLogger(__name__)
 TOKEN_HEADER = "x-telestitch-token"
 #: The largest request body: an SDP offer is a few KiB (64 KiB at most), a ground plane less.
 MAX_BODY_BYTES = 256 * 1024
-#: Reads that stay open under ``view_requires_token``.
-OPEN_READS = frozenset({"/api/health", "/api/clock"})
-#: Calls that are not reads but only watch: they need the token only to watch.
-VIEW_CALLS = frozenset({"/api/webrtc/offer"})
 READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 #: Wrong tokens from one address before it waits; then the wait doubles up to the maximum.
 FREE_FAILURES = 3
@@ -237,23 +232,17 @@ class GuardMiddleware:
         await self.app(scope, receive, send)
 
     def _check(self, scope: Scope, headers: Headers) -> None:
-        g, path, method = self.guard, scope["path"], scope["method"]
         length = headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
             raise Refused(413, "too_large", f"the body is over {MAX_BODY_BYTES} bytes")
-        if method in READ_METHODS:
-            reads_need_token = g.settings.view_requires_token and path not in OPEN_READS
-            if reads_need_token and (path.startswith("/api/") or path == "/metrics"):
-                g.verify(headers.get(TOKEN_HEADER), client_address(scope))
+        if scope["method"] in READ_METHODS:
             return
-        why = g.origin_refusal(headers)
+        why = self.guard.origin_refusal(headers)
         if why is not None:
             raise Refused(403, "origin", f"refused: {why}; changes come from the robot's page")
         has_body = (length not in (None, "0")) or "transfer-encoding" in headers
         if (has_body or "content-type" in headers) and not _json_body(headers):
             raise Refused(415, "content_type", "the body must be JSON (application/json)")
-        if path not in VIEW_CALLS or g.settings.view_requires_token:
-            g.verify(headers.get(TOKEN_HEADER), client_address(scope))
 
     async def _capped(self, scope: Scope, headers: Headers, receive: Receive) -> Receive:
         """``receive`` for a body without ``Content-Length`` (chunked): read here, at most

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -47,6 +48,7 @@ class Teleop:
         self.model_info = model_info
         self.demo_rig = demo_rig
         self.ground_error: str | None = None
+        self.sockets: Counter[str] = Counter()  # open control sockets per client address
         self._model: Any = None
         self._task: asyncio.Task | None = None
         # The view must be loaded again: its ground plane could not be made, or one was set

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException
 from pydantic import BaseModel, Field
 
 from ..alignment import MAX_REALIGN_FRAMES, MAX_REALIGN_SECONDS, AlignmentBusy
-from ..service import Service
-from . import service
+from . import Svc, operator, viewer
 
 router = APIRouter()
-Svc = Annotated[Service, Depends(service)]
 
 
 class RealignRequest(BaseModel):
@@ -37,6 +35,7 @@ class JobRef(BaseModel):
     status_code=202,
     summary="Re-estimate the alignment from live frames (202 + job id)",
     response_model=JobRef,
+    dependencies=[Depends(operator)],
     responses={
         401: {"description": "the token is missing or wrong"},
         403: {"description": "not from the robot's own page"},
@@ -54,7 +53,9 @@ async def realign(svc: Svc, request: RealignRequest | None = None) -> JobRef:
     return JobRef(id=job.id, state=job.state, url=f"/api/realign/{job.id}")
 
 
-@router.get("/api/realign/{job_id}", summary="A realignment job's state")
+@router.get(
+    "/api/realign/{job_id}", summary="A realignment job's state", dependencies=[Depends(viewer)]
+)
 async def realign_state(job_id: str, svc: Svc) -> dict[str, Any]:
     job = svc.alignment.jobs.get(job_id)
     if job is None:

@@ -1,22 +1,22 @@
-"""What the service is doing: status, health, clock, Prometheus metrics, the newest frame."""
+"""What the service is doing: status, Prometheus metrics, the newest frame (``router``: for
+viewers), and health and clock (``probes``: open, they tell a stranger nothing)."""
 
 from __future__ import annotations
 
 import asyncio
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Annotated, Any
+from typing import Any
 
 import cv2
 from fastapi import APIRouter, Depends, HTTPException
 from fastapi.responses import JSONResponse, Response
 
 from ..metrics import CONTENT_TYPE
-from ..service import Service
-from . import service
+from . import Svc, viewer
 
-router = APIRouter()
-Svc = Annotated[Service, Depends(service)]
+router = APIRouter(dependencies=[Depends(viewer)])
+probes = APIRouter()
 
 
 class Snapshots:
@@ -47,13 +47,13 @@ async def status(svc: Svc) -> dict[str, Any]:
     return svc.status()
 
 
-@router.get("/api/health", summary="200 while frames are being produced, else 503")
+@probes.get("/api/health", summary="200 while frames are being produced, else 503")
 async def health(svc: Svc) -> JSONResponse:
     ok, problems = svc.health()
     return JSONResponse({"ok": ok, "problems": problems}, status_code=200 if ok else 503)
 
 
-@router.get("/api/clock", summary="Server time in ms (the page's latency probe syncs on it)")
+@probes.get("/api/clock", summary="Server time in ms (the page's latency probe syncs on it)")
 async def clock() -> dict[str, float]:
     return {"ms": time.time() * 1000.0}
 

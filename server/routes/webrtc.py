@@ -1,27 +1,59 @@
-"""WebRTC signalling: the ICE servers to use, and the browser's offer answered."""
+"""WebRTC signalling, for viewers: the ICE servers to use, and the browser's offer answered."""
 
 from __future__ import annotations
 
-import json
-from typing import Annotated, Any
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
+from starlette.responses import Response
 
 from ..control.access import client_address
-from ..service import Service
 from ..webrtc import OfferError
-from . import service
+from . import Svc, viewer
 
-router = APIRouter()
-Svc = Annotated[Service, Depends(service)]
+
+def malformed(errors: list[Any]) -> str:
+    """What is wrong with a body that does not validate, as a person would say it."""
+    first = errors[0]
+    where = [str(part) for part in first.get("loc", ()) if part != "body"]
+    if first.get("type") == "json_invalid":
+        return "the body must be JSON with sdp and type"
+    if not where:
+        return "the body must be a JSON object with sdp and type"
+    return f"{'.'.join(where)} must be {_expected(first)}"
+
+
+def _expected(error: dict[str, Any]) -> str:
+    if error.get("type") in ("string_type", "missing", "string_too_short"):
+        return "a non-empty string"
+    return f"valid: {error.get('msg')}"
+
+
+class MalformedIs400(APIRoute):
+    """A body that does not validate is a 400 saying what is wrong, not FastAPI's generic
+    422 (FastAPI's docs: a custom APIRoute class)."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handle = super().get_route_handler()
+
+        async def handle_malformed(request: Request) -> Response:
+            try:
+                return await handle(request)
+            except RequestValidationError as exc:
+                raise HTTPException(400, malformed(list(exc.errors()))) from None
+
+        return handle_malformed
+
+
+router = APIRouter(dependencies=[Depends(viewer)], route_class=MalformedIs400)
 
 
 class Offer(BaseModel):
-    """The body of an offer, for the API's documentation: the handler reads it itself, so
-    that a malformed offer gets a 400 saying what is wrong rather than a generic 422."""
-
-    sdp: str = Field(description="The browser's SDP offer")
+    sdp: str = Field(min_length=1, description="The browser's SDP offer")
     type: str = Field("offer", description="Must be 'offer'")
 
 
@@ -40,12 +72,6 @@ async def webrtc_config(svc: Svc) -> dict[str, Any]:
     "/api/webrtc/offer",
     summary="WebRTC signalling: the browser's SDP offer in, the answer out",
     response_model=Answer,
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {"application/json": {"schema": Offer.model_json_schema()}},
-        }
-    },
     responses={
         400: {"description": "malformed offer (the reason is given)"},
         401: {"description": "watching needs the token (view_requires_token)"},
@@ -53,17 +79,9 @@ async def webrtc_config(svc: Svc) -> dict[str, Any]:
         503: {"description": "as many viewers as allowed are connected"},
     },
 )
-async def offer(request: Request, svc: Svc) -> Answer:
+async def offer(offer: Offer, request: Request, svc: Svc) -> Answer:
     try:
-        data = json.loads(await request.body())
-    except (ValueError, UnicodeDecodeError):
-        raise HTTPException(400, "the body must be JSON with sdp and type") from None
-    if not isinstance(data, dict):
-        raise HTTPException(400, "the body must be a JSON object with sdp and type")
-    try:
-        answer = await svc.webrtc.answer(
-            data.get("sdp"), data.get("type", "offer"), client_address(request.scope)
-        )
+        answer = await svc.webrtc.answer(offer.sdp, offer.type, client_address(request.scope))
     except OfferError as exc:
         raise HTTPException(400, str(exc)) from None
     return Answer(**answer)

@@ -81,6 +81,25 @@ def test_health_metrics_snapshot_docs_and_page(server):
     assert c.get("/js/stream.js").status_code == 200
 
 
+def test_every_route_declares_who_may_call_it(server):
+    """The token is each route's own dependency: every change needs the operator's token,
+    every read of the API (and the offer, which only watches) the viewer's, but for the
+    health probe and the clock. A route added without one fails here."""
+    spec = server.client.get("/openapi.json").json()
+    seen = set()
+    for path, operations in spec["paths"].items():
+        for method, op in operations.items():
+            schemes = {name for need in op.get("security", []) for name in need}
+            seen.add((method, path))
+            if (method, path) in (("get", "/api/health"), ("get", "/api/clock")):
+                assert not schemes, (method, path)
+            elif method == "get" or path == "/api/webrtc/offer":
+                assert schemes == {"viewer"}, (method, path, schemes)
+            else:
+                assert schemes == {"operator"}, (method, path, schemes)
+    assert {("put", "/api/ground"), ("post", "/api/realign"), ("get", "/metrics")} <= seen
+
+
 def test_health_command_finds_the_service_as_serve_does(server, tmp_path, monkeypatch, capsys):
     """`telestitch health` (Docker's HEALTHCHECK) on the running service: the port from the
     environment, then from a config file; a port with no service is unhealthy."""
