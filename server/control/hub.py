@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +33,7 @@ from ..settings import Settings
 from .access import AccessGuard, Refused
 from .drivers import Driver
 from .messages import Auth, Drive, Goto, Heartbeat, ProtocolError, Release, Stop, Take, parse
+from .motion import Goal, approach, limit, planned_path, toward, wrap
 from .view import VideoView
 
 log = logging.getLogger(__name__)
@@ -42,44 +43,10 @@ STATE_HZ = 10.0
 #: Messages per second a client may send (bursts up to ``RATE_BURST``) before being refused.
 RATE_PER_S = 60.0
 RATE_BURST = 30.0
-GOAL_TOLERANCE_M = 0.03
-FACE_TOLERANCE_RAD = 0.02
-#: Beyond this heading error the robot turns on the spot before driving to a goal.
-TURN_FIRST_RAD = 0.35
-GAIN_LINEAR = 1.2  # 1/s
-GAIN_ANGULAR = 2.5  # 1/s
 #: A driver silent for this long may have control taken from them by another token holder.
 TAKEOVER_S = 1.0
 #: How often the watchdog thread looks at the control loop.
 WATCHDOG_PERIOD_S = 0.02
-
-
-def wrap(angle: float) -> float:
-    """``angle`` in (-pi, pi]."""
-    return math.atan2(math.sin(angle), math.cos(angle))
-
-
-@dataclass
-class Goal:
-    """A tap-to-go target in the world frame: ``goto`` a floor point (x, y metres) or
-    ``face`` a heading (radians)."""
-
-    kind: Literal["goto", "face"]
-    x: float
-    y: float
-    heading: float
-    u: float
-    v: float
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "x": round(self.x, 4),
-            "y": round(self.y, 4),
-            "heading": round(self.heading, 4),
-            "u": round(self.u, 1),
-            "v": round(self.v, 1),
-        }
 
 
 @dataclass
@@ -106,15 +73,6 @@ class Client:
             return False
         self.allowance -= 1.0
         return True
-
-
-def limit(value: float, bound: float) -> float:
-    return max(-bound, min(bound, value))
-
-
-def approach(current: float, target: float, step: float) -> float:
-    """``current`` moved toward ``target`` by at most ``step``."""
-    return current + limit(target - current, step)
 
 
 class ControlHub:
@@ -242,33 +200,17 @@ class ControlHub:
         return False
 
     def _apply(self, client: Client, msg: Any, now: float) -> None:
-        kind = msg.type
-        if isinstance(msg, Auth):
-            if msg.token:  # "" is a page that has none: nothing to check, nothing to refuse
-                self._auth(client, msg.token)
-            return
-        if isinstance(msg, Take):
-            return self._take(client, msg)
-        if isinstance(msg, Release):
-            if self.holder == client.id:
-                self.holder = None
-                self._halt("release")
-            return
-        if isinstance(msg, Stop):
-            # Anyone allowed to drive may stop the robot, holder or not.
-            if not client.token_ok:
-                raise ProtocolError("unauthorized", self._token_reason(), kind)
-            self._halt("stop")
+        if self._apply_to_anyone(client, msg):
             return
         if self.holder != client.id:
-            raise ProtocolError("not_driver", self._not_driver_reason(client), kind)
+            raise ProtocolError("not_driver", self._not_driver_reason(client), msg.type)
         self._last_heard = now
         if isinstance(msg, Heartbeat):
             return
         refusal = self.refusal()
         if refusal is not None:
             self._halt(refusal[0])
-            raise ProtocolError(refusal[0], refusal[1], kind)
+            raise ProtocolError(refusal[0], refusal[1], msg.type)
         if isinstance(msg, Drive):
             self.goal = None
             self._drive = (
@@ -277,10 +219,29 @@ class ControlHub:
             )
             self._drive_at = now
             self._step(now)  # at once: the first command must not wait for the next tick
-            return
-        if isinstance(msg, Goto):
+        elif isinstance(msg, Goto):
             self._goto(msg)
             self._step(now)
+
+    def _apply_to_anyone(self, client: Client, msg: Any) -> bool:
+        """The messages any client may send, holding control or not: whether ``msg`` was one."""
+        if isinstance(msg, Auth):
+            if msg.token:  # "" is a page that has none: nothing to check, nothing to refuse
+                self._auth(client, msg.token)
+        elif isinstance(msg, Take):
+            self._take(client, msg)
+        elif isinstance(msg, Release):
+            if self.holder == client.id:
+                self.holder = None
+                self._halt("release")
+        elif isinstance(msg, Stop):
+            # Anyone allowed to drive may stop the robot, holder or not.
+            if not client.token_ok:
+                raise ProtocolError("unauthorized", self._token_reason(), msg.type)
+            self._halt("stop")
+        else:
+            return False
+        return True
 
     def refusal(self) -> tuple[str, str] | None:
         """(code, reason) when nobody may drive now: the robot's base is not connected, or
@@ -375,45 +336,14 @@ class ControlHub:
         self.driver.command(0.0, 0.0)
 
     def _wanted(self) -> tuple[float, float]:
-        if self.goal is not None:
-            return self._toward_goal(self.goal)
-        return self._drive
-
-    def _toward_goal(self, goal: Goal) -> tuple[float, float]:
-        s = self.settings
-        x, y, heading = self.driver.pose()
-        if goal.kind == "goto":
-            dx, dy = goal.x - x, goal.y - y
-            distance = math.hypot(dx, dy)
-            if distance < GOAL_TOLERANCE_M:
-                return self._reached()
-            error = wrap(math.atan2(dy, dx) - heading)
-            angular = self._turn(error)
-            if abs(error) > TURN_FIRST_RAD:
-                return 0.0, angular
-            # Slow enough to stop at the goal: v <= sqrt(2 a d).
-            linear = min(
-                s.max_linear, GAIN_LINEAR * distance, math.sqrt(2 * s.max_linear_accel * distance)
-            )
-            return linear * math.cos(error), angular
-        error = wrap(goal.heading - heading)
-        if abs(error) < FACE_TOLERANCE_RAD:
-            return self._reached()
-        return 0.0, self._turn(error)
-
-    def _turn(self, error: float) -> float:
-        s = self.settings
-        rate = min(
-            s.max_angular,
-            GAIN_ANGULAR * abs(error),
-            math.sqrt(2 * s.max_angular_accel * abs(error)),
-        )
-        return math.copysign(rate, error)
-
-    def _reached(self) -> tuple[float, float]:
-        self.goal = None
-        self.goal_result = "reached"
-        return 0.0, 0.0
+        if self.goal is None:
+            return self._drive
+        speeds = toward(self.goal, self.driver.pose(), self.settings)
+        if speeds is None:
+            self.goal = None
+            self.goal_result = "reached"
+            return 0.0, 0.0
+        return speeds
 
     def _step(self, now: float) -> None:
         dt = max(0.0, min(now - self._tick, 0.1))
@@ -458,16 +388,6 @@ class ControlHub:
                 self._halt("error")
 
     # -- state
-    def _path(self) -> list[list[float]]:
-        goal, view = self.goal, self.view
-        if goal is None or goal.kind != "goto" or view is None or view.ground is None:
-            return []
-        x, y, h = self.driver.pose()
-        t = np.linspace(0.0, 1.0, 16)[:, None]
-        world = np.array([x, y, 0.0]) + t * np.array([goal.x - x, goal.y - y, 0.0])
-        pixels = view.ground.to_pixels(Pose(x, y, h).to_robot(world)[:, :2])
-        return np.round(pixels[np.isfinite(pixels).all(axis=1)], 1).tolist()
-
     def state_for(self, client: Client | None) -> dict[str, Any]:
         robot = self.driver.status()
         refusal = self.refusal()
@@ -483,7 +403,7 @@ class ControlHub:
             "speeds": robot["speeds"],
             "goal": None if self.goal is None else self.goal.as_dict(),
             "goal_result": self.goal_result,
-            "path": self._path(),
+            "path": planned_path(self.goal, self.driver.pose(), self.view),
             "video": None if self.view is None else self.view.as_dict(),
             "refused": None if refusal is None else {"error": refusal[0], "message": refusal[1]},
             "robot_link": robot["link"],
