@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from ..clients import offer_without_candidates
-from . import serve as bench_serve
+from .service import ServiceUnderTest, free_port, rss_mb
 
 TOKEN = "bench-safety-token"
 DEADMAN_S = 0.3
@@ -60,11 +60,11 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-class SafetyService(bench_serve.ServiceUnderTest):
+class SafetyService(ServiceUnderTest):
     """The demo service with a token and the bench's deadman, in its own process."""
 
     def __init__(self, work: Path) -> None:
-        self.port = bench_serve._free_port()
+        self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         env = {k: v for k, v in os.environ.items() if not k.startswith("TELESTITCH_")}
         env.update(
@@ -242,11 +242,11 @@ def _send_body(port: int, chunked: bool) -> None:
 
 def rss_after_big_bodies(svc: SafetyService) -> tuple[float, float]:
     """The service's RSS (MB) before and after a 64 MiB body, sent both ways."""
-    before = bench_serve.rss_mb([svc.proc.pid])
+    before = rss_mb([svc.proc.pid])
     for chunked in (False, True):
         _send_body(svc.port, chunked)
     time.sleep(1.0)
-    return before, bench_serve.rss_mb([svc.proc.pid])
+    return before, rss_mb([svc.proc.pid])
 
 
 def watchdog_in_process() -> float:

@@ -17,14 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import signal
-import socket
-import subprocess
 import sys
 import time
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +29,8 @@ from stitching.commands import size_arg
 
 from ..clients import CHROMIUM, CHROMIUM_FLAGS
 from ..stats import percentiles
+from .clips import make_clips
+from .service import ServiceUnderTest, cpu_seconds, process_tree, rss_mb
 
 TARGET_FPS = 30.0
 #: "30 fps sustained": outside the realignment window, the mean presented rate is at least
@@ -45,10 +42,6 @@ TARGET_P95_MS = 80.0
 REALIGN_MIN_FPS = 25.0
 REALIGN_MAX_S = 3.0
 SOAK_MAX_GROWTH_MB = 20.0
-#: The clips' path: (duration s, heading rad at the end) legs, still at first (where the
-#: service aligns) and again where the realignment is asked for.
-CLIP_LEGS = ((3.0, 0.0), (2.0, 0.3), (1.5, 0.3), (2.5, -0.1), (1.0, 0.0))
-HZ = os.sysconf("SC_CLK_TCK")
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -73,186 +66,6 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=run)
     return p
-
-
-# --------------------------------------------------------------------------- inputs
-
-
-def _heading(t: float) -> float:
-    t %= sum(d for d, _ in CLIP_LEGS)
-    h = 0.0
-    for duration, h1 in CLIP_LEGS:
-        if t <= duration:
-            return h + (h1 - h) * (0.5 - 0.5 * math.cos(math.pi * t / duration))
-        t -= duration
-        h = h1
-    return h
-
-
-def _letterbox(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``image`` scaled to fit ``size`` (keeping its aspect) on black."""
-    import cv2
-
-    w, h = size
-    scale = min(w / image.shape[1], h / image.shape[0])
-    iw, ih = int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale))
-    out = np.zeros((h, w, 3), np.uint8)
-    x0, y0 = (w - iw) // 2, (h - ih) // 2
-    out[y0 : y0 + ih, x0 : x0 + iw] = cv2.resize(image, (iw, ih), interpolation=cv2.INTER_LINEAR)
-    return out
-
-
-def make_clips(work: Path, size: tuple[int, int], fps: int) -> dict[str, Path]:
-    """The FF and DF clips (cached in ``work``)."""
-    import av
-
-    from stitching.scenes import RIGS, Pose, Renderer
-
-    meta = {"size": list(size), "fps": fps, "legs": CLIP_LEGS, "rig": "pano_level", "v": 1}
-    paths = {n: work / f"camera_{n}.mp4" for n in ("ff", "df")}
-    stamp = work / "clips.json"
-    fresh = stamp.is_file() and all(p.is_file() for p in paths.values())
-    if fresh and json.loads(stamp.read_text()) == json.loads(json.dumps(meta)):
-        return paths
-    print(f"bench serve: rendering two {size[0]}x{size[1]} clips of the demo rig...", flush=True)
-    renderer = Renderer(RIGS["pano_level"])
-    n = int(round(sum(d for d, _ in CLIP_LEGS) * fps))
-    outs, streams = {}, {}
-    for name, path in paths.items():
-        outs[name] = av.open(str(path), "w")
-        s = outs[name].add_stream("libx264", rate=fps)
-        s.width, s.height, s.pix_fmt = size[0], size[1], "yuv420p"
-        s.options = {"preset": "veryfast", "crf": "20", "g": str(fps)}
-        s.time_base = Fraction(1, fps)
-        streams[name] = s
-    try:
-        for i in range(n):
-            views = renderer.render(Pose(heading=_heading(i / fps)))
-            for name, image in zip(("ff", "df"), views, strict=True):
-                frame = av.VideoFrame.from_ndarray(_letterbox(image, size), format="bgr24")
-                frame.pts = i
-                for packet in streams[name].encode(frame):
-                    outs[name].mux(packet)
-        for name in paths:
-            for packet in streams[name].encode():
-                outs[name].mux(packet)
-    finally:
-        for out in outs.values():
-            out.close()
-    stamp.write_text(json.dumps(meta))
-    return paths
-
-
-# --------------------------------------------------------------------------- processes
-
-
-def _stat(pid: int) -> list[str] | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-
-
-def process_tree(root: int) -> list[int]:
-    parents: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit() and (st := _stat(int(entry))) is not None:
-            parents.setdefault(int(st[1]), []).append(int(entry))
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        out.append(pid)
-        todo += parents.get(pid, [])
-    return out
-
-
-def cpu_seconds(pids: list[int]) -> dict[int, float]:
-    out = {}
-    for pid in pids:
-        st = _stat(pid)
-        if st is not None:
-            out[pid] = (int(st[11]) + int(st[12])) / HZ
-    return out
-
-
-def rss_mb(pids: list[int]) -> float:
-    total = 0
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/status") as f:
-                for line in f:
-                    if line.startswith("VmRSS:"):
-                        total += int(line.split()[1])
-        except OSError:
-            pass
-    return total / 1024.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class ServiceUnderTest:
-    def __init__(self, work: Path, clips: dict[str, Path], fps: int, codec: str) -> None:
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        state = work / "state"
-        if state.exists():
-            for p in sorted(state.rglob("*"), reverse=True):
-                p.unlink() if p.is_file() else p.rmdir()
-        env = {k: v for k, v in os.environ.items() if not k.startswith("TELESTITCH_")}
-        env.update(
-            TELESTITCH_FF=f"file:{clips['ff']}",
-            TELESTITCH_DF=f"file:{clips['df']}",
-            TELESTITCH_FPS=str(fps),
-            TELESTITCH_CODECS=json.dumps([codec]),
-            TELESTITCH_STATE_DIR=str(state),
-            TELESTITCH_LATENCY_PROBE="1",
-            TELESTITCH_ICE_HOST_ADDRESSES='["127.0.0.1"]',
-            TELESTITCH_LOG_LEVEL="warning",
-        )
-        self._launch(work, env)
-
-    def _launch(self, work: Path, env: dict[str, str]) -> None:
-        self.log = open(work / "server.log", "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server", "--host", "127.0.0.1", "--port", str(self.port)],
-            env=env,
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-        )
-        import httpx
-
-        self.http = httpx.Client(base_url=self.url, timeout=20)
-
-    def get(self, path: str) -> Any:
-        return self.http.get(path).json()
-
-    def wait(self, check, timeout: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the service exited ({self.proc.returncode}); see its log")
-            try:
-                if value := check():
-                    return value
-            except Exception:  # not up yet
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"timed out waiting for {what}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        self.http.close()
-        self.log.close()
 
 
 # --------------------------------------------------------------------------- measuring
