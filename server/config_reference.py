@@ -47,16 +47,20 @@ def type_name(annotation: Any) -> str:
     if origin is dict:
         return f"object of {type_name(args[0])}: {type_name(args[1])}"
     if isinstance(annotation, type):
-        if issubclass(annotation, BaseModel):
-            return f"{annotation.__name__} {{{', '.join(annotation.model_fields)}}}"
-        if issubclass(annotation, enum.Enum):
-            return " / ".join(str(m.value) for m in annotation)
-        if issubclass(annotation, Path):
-            return "path"
-        if annotation.__name__.startswith("Secret"):
-            return "secret string"
-        return {"str": "string", "bool": "bool"}.get(annotation.__name__, annotation.__name__)
+        return _class_name(annotation)
     return str(annotation).replace("typing.", "")
+
+
+def _class_name(annotation: type) -> str:
+    if issubclass(annotation, BaseModel):
+        return f"{annotation.__name__} {{{', '.join(annotation.model_fields)}}}"
+    if issubclass(annotation, enum.Enum):
+        return " / ".join(str(m.value) for m in annotation)
+    if issubclass(annotation, Path):
+        return "path"
+    if annotation.__name__.startswith("Secret"):
+        return "secret string"
+    return {"str": "string", "bool": "bool"}.get(annotation.__name__, annotation.__name__)
 
 
 def _jsonable(value: Any) -> Any:

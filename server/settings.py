@@ -69,6 +69,23 @@ def shown_uri(uri: str) -> str:
     return urlunsplit(parts._replace(netloc=f"{user.split(':', 1)[0]}:***@{host}"))
 
 
+def _rtsp_spec(uri: str) -> CameraSpec:
+    parts = urlsplit(uri)
+    if not parts.hostname:
+        raise ValueError(f"RTSP URI {uri!r} has no host: {CAMERA_URI_HELP}")
+    try:
+        parts.port  # noqa: B018 - raises ValueError on a bad port
+    except ValueError as exc:
+        raise ValueError(f"RTSP URI {uri!r} has a bad port: {exc}") from None
+    return CameraSpec("rtsp", uri)
+
+
+def _after_scheme(text: str) -> str:
+    """What follows ``v4l2:`` or ``file:`` (and an optional ``//``)."""
+    rest = text[5:]
+    return rest[2:] if rest.startswith("//") else rest
+
+
 def parse_camera_uri(uri: str) -> CameraSpec:
     """``v4l2:/dev/video0`` | ``rtsp://...`` | ``rtsps://...`` | ``file:clip.mp4`` | ``demo``
     (or ``demo:RIG``); ValueError naming what is wrong otherwise."""
@@ -81,25 +98,14 @@ def parse_camera_uri(uri: str) -> CameraSpec:
     if lower.startswith("demo:"):
         return CameraSpec("demo", text[5:])
     if lower.startswith(("rtsp://", "rtsps://")):
-        parts = urlsplit(text)
-        if not parts.hostname:
-            raise ValueError(f"RTSP URI {uri!r} has no host: {CAMERA_URI_HELP}")
-        try:
-            parts.port  # noqa: B018 - raises ValueError on a bad port
-        except ValueError as exc:
-            raise ValueError(f"RTSP URI {uri!r} has a bad port: {exc}") from None
-        return CameraSpec("rtsp", text)
+        return _rtsp_spec(text)
     if lower.startswith("v4l2:"):
-        device = text[5:]
-        if device.startswith("//"):
-            device = device[2:]
+        device = _after_scheme(text)
         if not device.startswith("/dev/"):
             raise ValueError(f"V4L2 URI {uri!r} must name a device like v4l2:/dev/video0")
         return CameraSpec("v4l2", device)
     if lower.startswith("file:"):
-        path = text[5:]
-        if path.startswith("//"):
-            path = path[2:]
+        path = _after_scheme(text)
         if not path:
             raise ValueError(f"file URI {uri!r} names no file: use file:PATH")
         return CameraSpec("file", path)
