@@ -16,6 +16,10 @@ the adaptation.
   frame at once instead of holding it in its jitter buffer).
 - ``RTCRtpSender._RTCRtpSender__rtp_header_extensions_map`` (name-mangled, private): each
   sender's extension map, replaced by :class:`PlayoutDelayMap`, which writes that extension.
+- ``RTCRtpSender._send_keyframe`` (private): what a sender does on the browser's PLI or FIR;
+  wrapped, so that the request also reaches the shared encoder through the sender's track
+  (``keyframe_wanted()``, ``server.encoding``): a sender that sends encoded packets has no
+  encoder of its own to ask.
 - ``aioice.ice.get_host_addresses(use_ipv4, use_ipv6)``: replaced to offer only the host
   addresses the settings name (e.g. loopback for tests and benchmarks).
 """
@@ -65,6 +69,11 @@ def _targets() -> list[tuple[str, str, Any]]:
             SENDER_MAP in RTCRtpSender.__init__.__code__.co_names,
         ),
         ("aiortc", "aiortc.rtp.HeaderExtensionsMap", hasattr(rtp, "HeaderExtensionsMap")),
+        (
+            "aiortc",
+            "RTCRtpSender._send_keyframe",
+            callable(getattr(RTCRtpSender, "_send_keyframe", None)),
+        ),
         (
             "aioice",
             "aioice.ice.get_host_addresses",
@@ -184,6 +193,20 @@ def zero_playout_delay(sender: RTCRtpSender) -> bool:
         return False
     setattr(sender, attribute, PlayoutDelayMap())
     return True
+
+
+def pass_keyframe_requests() -> None:
+    """A sender's PLI / FIR also goes to its track's ``keyframe_wanted()``, if it has one."""
+    original = getattr(RTCRtpSender._send_keyframe, "__wrapped__", RTCRtpSender._send_keyframe)
+
+    def _send_keyframe(self: RTCRtpSender) -> None:
+        original(self)
+        wanted = getattr(self.track, "keyframe_wanted", None)
+        if wanted is not None:
+            wanted()
+
+    _send_keyframe.__wrapped__ = original  # type: ignore[attr-defined]
+    RTCRtpSender._send_keyframe = _send_keyframe  # type: ignore[method-assign]
 
 
 def offer_host_addresses(addresses: list[str]) -> None:

@@ -177,6 +177,7 @@ class Service:
             },
             "viewers": self.webrtc.connected,
             "peers": len(self.webrtc.viewers),  # connected or still connecting
+            "encoders": self.webrtc.encoders(),  # viewers per codec, each codec encoded once
             "robot": self.teleop.hub.robot_status(),
             "control": {**self.teleop.hub.status(), "ground_error": self.teleop.ground_error},
             "model": a["model"],

@@ -1,25 +1,25 @@
-"""WebRTC: one FDF source track, one relayed track per viewer, offer/answer signalling.
+"""WebRTC: offer/answer signalling and one peer connection per viewer, fed by one encoder
+per codec (``server.encoding``).
 
 - The server answers as DTLS *server*: aiortc 1.16 with cryptography 51 never completes the
   handshake as DTLS client with Chromium (docs/design.md, known pitfalls), so the offer's
   ``a=setup:actpass`` is read as ``active`` (the browser is the DTLS client).
-- ``MediaRelay.subscribe(track, buffered=False)``: each viewer only ever gets the newest frame;
-  stale frames are dropped, never queued.
+- Each stitched frame is encoded once per codec, whatever the number of viewers; each viewer
+  only ever gets the newest frame: stale frames are dropped, never queued.
 - Zero playout delay (``Settings.zero_playout_delay``): every RTP packet carries the
   playout-delay header extension with min = max = 0, which Chromium takes as "render at
   once": no jitter buffer (19-27 ms measured on loopback without it), so lower latency and
   no frame held back and then shown in the same display refresh as the next one. aiortc does
   not know this extension: it is added to the extensions aiortc answers with, and each
   sender's extension map writes it.
-- The source track's ``recv()`` does no CPU work: the frame was stitched, converted to I420
-  and wrapped in an ``av.VideoFrame`` by the stitching worker and its feeder thread.
+- The encoders do no conversion: the frame was stitched, converted to I420 and wrapped in an
+  ``av.VideoFrame`` by the stitching worker and its feeder thread.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import fractions
 import logging
 import re
 import time
@@ -28,24 +28,23 @@ from collections import Counter, OrderedDict
 from typing import Any
 
 from aiortc import (
-    MediaStreamTrack,
     RTCConfiguration,
     RTCIceServer,
     RTCPeerConnection,
+    RTCRtpCodecParameters,
     RTCRtpSender,
     RTCSessionDescription,
 )
-from aiortc.contrib.media import MediaRelay
+from aiortc import sdp as aiortc_sdp
 
 from . import aiortc_shim
 from .control.access import Refused
+from .encoding import CodecStream, FrameClock, ViewerTrack
 from .settings import Settings
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
 
-VIDEO_CLOCK = 90_000
-TIME_BASE = fractions.Fraction(1, VIDEO_CLOCK)
 MAX_SDP_BYTES = 64 * 1024
 #: A connected viewer whose browser sent no RTCP report for this long has gone (closed tab,
 #: lost network): it is dropped, so that its encoder stops (ICE alone takes ~30 s to notice).
@@ -84,37 +83,6 @@ class FrameHub:
         return self.latest
 
 
-class FDFTrack(MediaStreamTrack):
-    """The FDF video: each ``recv()`` returns the newest stitched frame not yet sent."""
-
-    kind = "video"
-
-    def __init__(self, hub: FrameHub, on_frame: Any = None) -> None:
-        super().__init__()
-        self.hub = hub
-        self.on_frame = on_frame
-        self._last_seq = 0
-        self._t0: float | None = None
-        self._last_pts = -1
-
-    async def recv(self):  # type: ignore[override]
-        frame = await self.hub.next(self._last_seq)
-        self._last_seq = frame.seq
-        video = frame.video_frame
-        # Timestamps from the capture clock, not from when the encoder asked: the browser's
-        # jitter buffer then spaces the frames as the camera took them instead of bunching
-        # those that reached the encoder late (and dropping one of each bunch on screen).
-        when = frame.captured if frame.captured is not None else time.time()
-        if self._t0 is None:
-            self._t0 = when
-        self._last_pts = max(self._last_pts + 1, int((when - self._t0) * VIDEO_CLOCK))
-        video.pts = self._last_pts
-        video.time_base = TIME_BASE
-        if self.on_frame is not None:
-            self.on_frame(frame)
-        return video
-
-
 def force_dtls_server(sdp: str) -> str:
     """The offer with ``a=setup:actpass`` read as ``a=setup:active``, so that our answer takes
     the DTLS server role (``passive``)."""
@@ -147,8 +115,17 @@ async def _last_report(pc: RTCPeerConnection) -> float:
     return last
 
 
+def answered_codec(answer_sdp: str) -> RTCRtpCodecParameters:
+    """The codec our answer sends the video in (the first of its video section)."""
+    media = [m for m in aiortc_sdp.SessionDescription.parse(answer_sdp).media if m.kind == "video"]
+    codecs = [c for c in media[0].rtp.codecs if c.mimeType.lower() != "video/rtx"] if media else []
+    if not codecs:
+        raise OfferError("no video codec in common with this offer")
+    return codecs[0]
+
+
 class Viewer:
-    def __init__(self, pc: RTCPeerConnection, track: MediaStreamTrack, address: str) -> None:
+    def __init__(self, pc: RTCPeerConnection, track: ViewerTrack, address: str) -> None:
         self.id = uuid.uuid4().hex[:8]
         self.pc = pc
         self.track = track
@@ -163,14 +140,16 @@ class WebRTCServer:
     def __init__(self, settings: Settings, hub: FrameHub, on_frame: Any = None) -> None:
         self.settings = settings
         self.hub = hub
-        self.relay = MediaRelay()
-        self.source = FDFTrack(hub, on_frame)
+        self.on_frame = on_frame
+        self.clock = FrameClock()
+        self.streams: dict[str, CodecStream] = {}  # by codec (mime type, lower case)
         self.viewers: dict[str, Viewer] = {}
         self._offers: OrderedDict[str, tuple[float, float]] = OrderedDict()  # allowance, when
         self._watchdog: asyncio.Task | None = None
         aiortc_shim.check()
         aiortc_shim.offer_host_addresses(settings.ice_host_addresses)
         aiortc_shim.configure_encoders(settings.bitrate, settings.max_bitrate, settings.h264_preset)
+        aiortc_shim.pass_keyframe_requests()
         if settings.zero_playout_delay:
             aiortc_shim.answer_with_playout_delay()
 
@@ -209,6 +188,18 @@ class WebRTCServer:
             chosen += [c for c in available if c.mimeType.lower() == f"video/{name.lower()}"]
         return chosen + [c for c in available if c.mimeType.lower() == "video/rtx"]
 
+    def _stream(self, codec: RTCRtpCodecParameters) -> CodecStream:
+        """The shared encoder of ``codec``, started with its first viewer."""
+        key = codec.mimeType.lower()
+        if key not in self.streams:
+            self.streams[key] = CodecStream(codec, self.hub.next, self.clock, self.on_frame)
+            self.streams[key].start()
+        return self.streams[key]
+
+    def encoders(self) -> dict[str, int]:
+        """The viewers of each codec's one encoder."""
+        return {stream.name: stream.viewers for stream in self.streams.values()}
+
     @property
     def connected(self) -> int:
         return sum(1 for v in self.viewers.values() if v.pc.connectionState == "connected")
@@ -245,7 +236,7 @@ class WebRTCServer:
         self._admit(address)
         self._check_room(address)  # and the viewer counted before the first await
         pc = RTCPeerConnection(self._configuration())
-        track = self.relay.subscribe(self.source, buffered=False)
+        track = ViewerTrack()
         viewer = Viewer(pc, track, address)
         self.viewers[viewer.id] = viewer
 
@@ -271,6 +262,7 @@ class WebRTCServer:
                 raise OfferError("the offer has no video section")
             answer = await pc.createAnswer()
             await pc.setLocalDescription(answer)
+            track.use(self._stream(answered_codec(pc.localDescription.sdp)))
         except OfferError:
             await self._drop(viewer)
             raise
@@ -292,6 +284,8 @@ class WebRTCServer:
         if self._watchdog is not None:
             self._watchdog.cancel()
         await asyncio.gather(*(self._drop(v) for v in list(self.viewers.values())))
+        for stream in self.streams.values():
+            stream.close()
 
     def status(self) -> dict[str, Any]:
         return {

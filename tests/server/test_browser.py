@@ -1,7 +1,8 @@
 """Real browser: headless Chromium (Debian's /usr/bin/chromium through Playwright) opens `/`
 of the service running the demo and keeps decoding its video for 10 s, with a second page
-playing at the same time. The frames are counted in the page with requestVideoFrameCallback
-(web/js/stream.js). How fast is `telestitch bench serve`'s to measure, not this test's."""
+playing at the same time, both from one encoder. The frames are counted in the page with
+requestVideoFrameCallback (web/js/stream.js). How fast is `telestitch bench serve`'s to
+measure, not this test's."""
 
 from __future__ import annotations
 
@@ -93,6 +94,8 @@ def test_demo_plays_in_two_pages(demo_server):
         finally:
             browser.close()
     assert all(s["viewers"] == 2 for s in status_during[1:]), [s["viewers"] for s in status_during]
+    # Both pages are fed by one VP8 encoder (issue 16).
+    assert all(s["encoders"] == {"VP8": 2} for s in status_during), status_during[-1]["encoders"]
     assert all(s["output"]["mode"] == "stitched" for s in status_during)
     assert size == status_during[-1]["output"]["size"]
     # Liveness, not speed: each page went on decoding new frames through the whole run.

@@ -1,0 +1,127 @@
+"""One encoder per codec for every viewer (server/encoding.py, issue 16): aiortc's real VP8
+encoder and PyAV's real VP8 decoder, frames published to a real FrameHub as the service
+publishes them. Each viewer's packets must decode on their own, from its first one."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import av
+import cv2
+import numpy as np
+import pytest
+from aiortc.rtcrtpparameters import RTCRtpCodecParameters
+
+from server.encoding import KEYFRAME_INTERVAL_S, CodecStream, FrameClock, ViewerTrack
+from server.webrtc import FrameHub
+from server.worker import OutputFrame
+
+VP8 = RTCRtpCodecParameters(mimeType="video/VP8", clockRate=90000, payloadType=96)
+SIZE = (320, 240)
+
+
+def _frames(image: np.ndarray, count: int) -> list[OutputFrame]:
+    """``count`` frames of ``image`` panning, as the worker's feeder makes them."""
+    out = []
+    for seq in range(1, count + 1):
+        shifted = np.roll(cv2.resize(image, SIZE), seq * 4, axis=1)
+        video = av.VideoFrame.from_ndarray(shifted, format="bgr24").reformat(format="yuv420p")
+        i420 = video.to_ndarray()
+        out.append(
+            OutputFrame(i420, SIZE, seq, time.time(), time.time(), "stitched", "m", 1.0, video)
+        )
+    return out
+
+
+class Counting:
+    """The stream's real encoder, counted."""
+
+    def __init__(self, encoder) -> None:
+        self.encoder = encoder
+        self.calls = 0
+
+    def encode(self, frame, force_keyframe=False):
+        self.calls += 1
+        return self.encoder.encode(frame, force_keyframe)
+
+
+def _decodes(packets: list[av.Packet]) -> int:
+    """Frames a fresh VP8 decoder makes of ``packets`` (it raises on a frame it cannot)."""
+    decoder = av.CodecContext.create("vp8", "r")
+    return sum(len(decoder.decode(p)) for p in packets)
+
+
+async def _publish(hub: FrameHub, frames: list[OutputFrame], fps: float = 30.0) -> None:
+    for frame in frames:
+        hub.publish(frame)
+        await asyncio.sleep(1.0 / fps)
+
+
+@pytest.fixture
+def image(carpark) -> np.ndarray:
+    return carpark[0]
+
+
+def _is_keyframe(packet: av.Packet) -> bool:
+    return not bytes(packet)[0] & 1  # VP8's frame tag: P bit 0 on a key frame
+
+
+async def _collect(track: ViewerTrack, into: list[av.Packet], pause_after: int = 0) -> None:
+    while True:
+        into.append(await track.recv())
+        if len(into) == pause_after:
+            await asyncio.sleep(0.4)  # its sender is busy: frames go by without it
+
+
+async def _watch(frames, viewers: int, pause_after: int = 0):
+    """Publish ``frames`` at 30 fps to ``viewers`` tracks of one stream (the last one pausing
+    after ``pause_after`` packets); what each got, the stream's encodes, the tracks."""
+    hub = FrameHub()
+    stream = CodecStream(VP8, hub.next, FrameClock())
+    stream._encoder = counting = Counting(stream._encoder)
+    tracks = [ViewerTrack() for _ in range(viewers)]
+    for track in tracks:
+        track.use(stream)
+    stream.start()
+    got: list[list[av.Packet]] = [[] for _ in tracks]
+    tasks = [
+        asyncio.ensure_future(_collect(t, g, pause_after if i == viewers - 1 else 0))
+        for i, (t, g) in enumerate(zip(tracks, got, strict=True))
+    ]
+    started = time.monotonic()
+    await _publish(hub, frames)
+    await asyncio.sleep(0.3)  # the last frame encoded and taken
+    elapsed = time.monotonic() - started
+    for task in tasks:
+        task.cancel()
+    encodes = counting.calls
+    assert encodes == stream._seq  # nothing left in the encoder
+    for track in tracks:
+        track.stop()
+    stream.close()
+    return got, encodes, tracks, elapsed
+
+
+def test_every_viewer_gets_the_same_packets_of_one_encode(image):
+    (a, b), encodes, _, _ = asyncio.run(_watch(_frames(image, 30), 2))
+    assert len(a) >= 10
+    assert [bytes(p) for p in a] == [bytes(p) for p in b]
+    assert encodes == len(a)  # one encode per frame, for both viewers
+    assert _is_keyframe(a[0])
+    assert [p.pts for p in a] == sorted(p.pts for p in a)
+    assert _decodes(a) == len(a)
+
+
+def test_a_slow_viewer_skips_to_a_keyframe_alone_and_keyframes_are_rate_limited(image):
+    (fast, slow), encodes, (fast_track, slow_track), elapsed = asyncio.run(
+        _watch(_frames(image, 90), 2, pause_after=5)
+    )
+    assert slow_track.skipped > 0 and fast_track.skipped == 0
+    assert len(fast) == encodes > len(slow)
+    # Both decode from their first packet on: the slow one went on from a keyframe.
+    assert _decodes(fast) == len(fast)
+    assert _decodes(slow) == len(slow)
+    # The start's keyframe and the one the slow viewer asked for, no more than one a second.
+    keyframes = sum(_is_keyframe(p) for p in fast)
+    assert 2 <= keyframes <= 1 + elapsed / KEYFRAME_INTERVAL_S
