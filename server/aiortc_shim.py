@@ -20,6 +20,9 @@ the adaptation.
   wrapped, so that the request also reaches the shared encoder through the sender's track
   (``keyframe_wanted()``, ``server.encoding``): a sender that sends encoded packets has no
   encoder of its own to ask.
+- ``RTCRtpSender._RTCRtpSender__encoder`` (name-mangled, private): a sender's encoder, whose
+  ``target_bitrate`` the browser's REMB sets; read as that viewer's estimate for the shared
+  encoder.
 - ``aioice.ice.get_host_addresses(use_ipv4, use_ipv6)``: replaced to offer only the host
   addresses the settings name (e.g. loopback for tests and benchmarks).
 """
@@ -34,6 +37,7 @@ from aiortc.codecs import h264, vpx
 from aiortc.rtcrtpparameters import RTCRtpHeaderExtensionParameters
 
 SENDER_MAP = "_RTCRtpSender__rtp_header_extensions_map"
+SENDER_ENCODER = "_RTCRtpSender__encoder"
 
 
 class ShimError(RuntimeError):
@@ -69,6 +73,11 @@ def _targets() -> list[tuple[str, str, Any]]:
             SENDER_MAP in RTCRtpSender.__init__.__code__.co_names,
         ),
         ("aiortc", "aiortc.rtp.HeaderExtensionsMap", hasattr(rtp, "HeaderExtensionsMap")),
+        (
+            "aiortc",
+            f"RTCRtpSender.{SENDER_ENCODER}",
+            SENDER_ENCODER in RTCRtpSender.__init__.__code__.co_names,
+        ),
         (
             "aiortc",
             "RTCRtpSender._send_keyframe",
@@ -193,6 +202,12 @@ def zero_playout_delay(sender: RTCRtpSender) -> bool:
         return False
     setattr(sender, attribute, PlayoutDelayMap())
     return True
+
+
+def estimated_bitrate(sender: RTCRtpSender) -> int | None:
+    """The bitrate (bit/s) the browser's last REMB gave ``sender`` (its encoder's target;
+    None until it packed a first frame)."""
+    return getattr(getattr(sender, SENDER_ENCODER, None), "target_bitrate", None)
 
 
 def pass_keyframe_requests() -> None:

@@ -23,9 +23,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import av
-from aiortc import MediaStreamTrack, RTCRtpCodecParameters, rtcrtpsender
+from aiortc import MediaStreamTrack, RTCRtpCodecParameters, RTCRtpSender, rtcrtpsender
 from aiortc.codecs import h264, vpx
 
+from . import aiortc_shim
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
@@ -107,7 +108,7 @@ class CodecStream:
         self.clock = clock
         self.on_frame = on_frame
         self.latest: EncodedFrame | None = None
-        self.viewers = 0
+        self.tracks: set[ViewerTrack] = set()
         # The function a sender makes its encoder with (server.aiortc_shim configures it).
         self._encoder = rtcrtpsender.get_encoder(codec)
         self._depayload, self._is_keyframe = BITSTREAMS[codec.mimeType.lower()]
@@ -129,15 +130,24 @@ class CodecStream:
     def request_keyframe(self) -> None:
         self._keyframe_wanted = True
 
-    def subscribe(self) -> None:
-        self.viewers += 1
+    @property
+    def viewers(self) -> int:
+        return len(self.tracks)
+
+    def subscribe(self, track: ViewerTrack) -> None:
+        self.tracks.add(track)
         self._watched.set()
         self.request_keyframe()
 
-    def unsubscribe(self) -> None:
-        self.viewers = max(0, self.viewers - 1)
-        if not self.viewers:
+    def unsubscribe(self, track: ViewerTrack) -> None:
+        self.tracks.discard(track)
+        if not self.tracks:
             self._watched.clear()
+
+    def _bitrate(self) -> int | None:
+        """The lowest of the viewers' receiver estimates (None before any)."""
+        estimates = [e for t in self.tracks if (e := t.estimated_bitrate()) is not None]
+        return min(estimates) if estimates else None
 
     async def next(self, after_seq: int) -> EncodedFrame:
         """The newest encoded frame with ``seq > after_seq`` (waits for one)."""
@@ -169,6 +179,9 @@ class CodecStream:
             if self.on_frame is not None:
                 self.on_frame(frame)
             force = self._force_keyframe()
+            bitrate = self._bitrate()
+            if bitrate is not None:  # aiortc's encoder keeps it within its bounds
+                self._encoder.target_bitrate = bitrate
             try:
                 data = await loop.run_in_executor(self._executor, self._encode, video, force)
             except Exception:  # one bad frame must not end the stream
@@ -199,15 +212,20 @@ class ViewerTrack(MediaStreamTrack):
     def __init__(self) -> None:
         super().__init__()
         self.stream: CodecStream | None = None
+        self.sender: RTCRtpSender | None = None
         self._chosen = asyncio.Event()
         self._last_seq: int | None = None
         self._waiting = True  # for a keyframe: at the start and after a gap
         self.skipped = 0  # frames this viewer was too slow for
 
-    def use(self, stream: CodecStream) -> None:
-        self.stream = stream
-        stream.subscribe()
+    def use(self, stream: CodecStream, sender: RTCRtpSender | None = None) -> None:
+        self.stream, self.sender = stream, sender
+        stream.subscribe(self)
         self._chosen.set()
+
+    def estimated_bitrate(self) -> int | None:
+        """The bitrate the browser's estimate (REMB) gave this viewer's sender."""
+        return None if self.sender is None else aiortc_shim.estimated_bitrate(self.sender)
 
     def keyframe_wanted(self) -> None:
         """The browser's PLI or FIR."""
@@ -232,5 +250,5 @@ class ViewerTrack(MediaStreamTrack):
 
     def stop(self) -> None:
         if self.stream is not None and self.readyState != "ended":
-            self.stream.unsubscribe()
+            self.stream.unsubscribe(self)
         super().stop()

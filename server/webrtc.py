@@ -262,7 +262,7 @@ class WebRTCServer:
                 raise OfferError("the offer has no video section")
             answer = await pc.createAnswer()
             await pc.setLocalDescription(answer)
-            track.use(self._stream(answered_codec(pc.localDescription.sdp)))
+            track.use(self._stream(answered_codec(pc.localDescription.sdp)), transceiver.sender)
         except OfferError:
             await self._drop(viewer)
             raise
