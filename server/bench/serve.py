@@ -20,6 +20,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,13 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--codec", choices=("VP8", "H264"), default="VP8", help="the one video codec offered"
     )
+    p.add_argument(
+        "--viewers",
+        type=int,
+        default=1,
+        help="Chromium pages watching at once; each one's fps and capture-to-display p95 are "
+        "printed (the first one's figures are those above them)",
+    )
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=run)
     return p
@@ -93,12 +101,13 @@ def run(args: argparse.Namespace) -> int:
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     clips = make_clips(work, (w, h), args.fps)
-    service = ServiceUnderTest(work, clips, args.fps, args.codec)
+    service = ServiceUnderTest(work, clips, args.fps, args.codec, max_viewers=args.viewers)
     results: dict[str, Any] = {
         "size": [w, h],
         "fps_in": args.fps,
         "codec": args.codec,
         "cores": os.cpu_count(),
+        "viewer_count": args.viewers,
     }
     try:
         service.wait(lambda: service.http.get("/api/health").status_code == 200, 120, "health")
@@ -139,14 +148,43 @@ INBOUND_STATS_JS = """async () => {
 }"""
 
 
+def _open_viewers(args, service: ServiceUnderTest, browser) -> list[Any]:
+    """``args.viewers`` pages, each playing the video with the latency probe on."""
+    pages = []
+    for _ in range(args.viewers):
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(service.url + f"/?probe=1&jitter={args.jitter_ms:g}")
+        pages.append(page)
+    for page in pages:
+        service.wait(
+            lambda page=page: page.evaluate(
+                "window.telestitch && window.telestitch.stream.frames > 30"
+            ),
+            60,
+            "the video in the browser",
+        )
+    return pages
+
+
+def _viewer_figures(page, t0: float, t1: float) -> dict[str, Any]:
+    """One page's presented frame rate and capture-to-display latency over [t0, t1)."""
+    frames = page.evaluate("window.telestitch.stream.frameTimes")
+    lat = page.evaluate("window.telestitch.probe.all")
+    fps = per_second_fps(frames, t0, t1)
+    lat_ms = [ms for shown, ms, _ in lat if t0 <= shown <= t1]
+    p50, p95 = percentiles(lat_ms, (0.5, 0.95), 1)
+    return {
+        "fps_mean": round(len([t for t in frames if t0 <= t < t1]) / ((t1 - t0) / 1000), 2),
+        "fps_min": min(fps) if fps else 0,
+        "latency_p50_ms": p50,
+        "latency_p95_ms": p95,
+        "latency_samples": len(lat_ms),
+    }
+
+
 def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(service.url + f"/?probe=1&jitter={args.jitter_ms:g}")
-    service.wait(
-        lambda: page.evaluate("window.telestitch && window.telestitch.stream.frames > 30"),
-        60,
-        "the video in the browser",
-    )
+    pages = _open_viewers(args, service, browser)
+    page = pages[0]
     time.sleep(3.0)  # warm-up
     server_pids = process_tree(service.proc.pid)
     browser_pids = [
@@ -245,6 +283,7 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         realign["fps_during"] = window
         realign.pop("posted_ms")
         out["realign"] = realign
+    out["viewers"] = [_viewer_figures(each, t0, t1) for each in pages]
     if args.soak > 0:
         out["soak"] = _soak(args.soak, service, page, server_pids)
     return out
@@ -299,9 +338,11 @@ def report(r: dict[str, Any]) -> bool:
             missed.append(True)
         return "PASS" if ok else "FAIL"
 
+    n = r.get("viewer_count", 1)
     p(
         f"\nbench serve: {r['size'][0]}x{r['size'][1]} cameras at {r['fps_in']} fps, "
-        f"one Chromium viewer, {r['cores']} cores, {r['seconds']} s measured"
+        f"{n} Chromium viewer{'s' if n > 1 else ''}, {r['cores']} cores, "
+        f"{r['seconds']} s measured"
     )
     p(f"  FDF video              {r['output_size'][0]}x{r['output_size'][1]} {r['codec']}")
     out = r["fps_outside_realign"]
@@ -349,6 +390,7 @@ def report(r: dict[str, Any]) -> bool:
         f"  CPU                    service {r['cpu_service_pct']}% + browser "
         f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"
     )
+    _report_viewers(r.get("viewers") or [], _verdict)
     ra = r.get("realign")
     if ra:
         in_use = ra.get("in_use_s")
@@ -376,3 +418,19 @@ def report(r: dict[str, Any]) -> bool:
             f"[{_verdict(s['rss_growth_mb'] <= SOAK_MAX_GROWTH_MB)} <= {SOAK_MAX_GROWTH_MB:.0f}]"
         )
     return not missed
+
+
+def _report_viewers(viewers: list[dict[str, Any]], verdict: Callable[[bool], str]) -> None:
+    """Each page's figures, when there are several: every one is held to the bounds."""
+    if len(viewers) < 2:
+        return
+    for i, v in enumerate(viewers, 1):
+        p95 = v["latency_p95_ms"]
+        fps_ok = v["fps_mean"] >= SUSTAINED_MEAN - 0.5
+        p95_ok = p95 is not None and p95 <= TARGET_P95_MS
+        print(
+            f"  viewer {i:<2d}              fps mean {v['fps_mean']:.1f} (lowest second "
+            f"{v['fps_min']}) [{verdict(fps_ok)} >= {SUSTAINED_MEAN - 0.5:g}], "
+            f"capture-to-display p95 {'-' if p95 is None else f'{p95:.1f}'} ms "
+            f"[{verdict(p95_ok)} <= {TARGET_P95_MS:.0f}]"
+        )

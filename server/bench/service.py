@@ -66,7 +66,9 @@ def free_port() -> int:
 
 
 class ServiceUnderTest:
-    def __init__(self, work: Path, clips: dict[str, Path], fps: int, codec: str) -> None:
+    def __init__(
+        self, work: Path, clips: dict[str, Path], fps: int, codec: str, max_viewers: int = 4
+    ) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         state = work / "state"
@@ -83,6 +85,7 @@ class ServiceUnderTest:
             TELESTITCH_LATENCY_PROBE="1",
             TELESTITCH_ICE_HOST_ADDRESSES='["127.0.0.1"]',
             TELESTITCH_LOG_LEVEL="warning",
+            TELESTITCH_MAX_PEERS_PER_ADDRESS=str(max(4, max_viewers)),
         )
         self._launch(work, env)
 
