@@ -49,3 +49,15 @@ def test_a_run_within_every_bound_passes(capsys):
 def test_one_missed_bound_fails_the_run(capsys, missed):
     assert serve.report(_figures(**missed)) is False
     assert "FAIL" in capsys.readouterr().out
+
+
+def test_with_several_viewers_each_one_is_held_to_the_bounds(capsys):
+    good = {
+        "fps_mean": 30.0, "fps_min": 29, "latency_p50_ms": 40.0, "latency_p95_ms": 60.0,
+        "latency_samples": 300,
+    }  # fmt: skip
+    assert serve.report(_figures(viewer_count=2, viewers=[good, good])) is True
+    capsys.readouterr()
+    for missed in ({"fps_mean": 25.0}, {"latency_p95_ms": 95.0}, {"latency_p95_ms": None}):
+        assert serve.report(_figures(viewer_count=2, viewers=[good, {**good, **missed}])) is False
+        assert "FAIL" in next(ln for ln in capsys.readouterr().out.splitlines() if "viewer 2" in ln)
