@@ -213,7 +213,7 @@ class Settings(BaseSettings):
         ["VP8", "H264"], min_length=1, description="Video codecs offered, in preference order"
     )
     bitrate: int = Field(
-        2_500_000, ge=100_000, le=50_000_000, description="Start video bitrate per viewer (bit/s)"
+        2_500_000, ge=100_000, le=50_000_000, description="Start video bitrate of each codec's encoder (bit/s)"
     )
     max_bitrate: int = Field(
         6_000_000, ge=100_000, le=50_000_000, description="Largest video bitrate (bit/s)"
@@ -222,8 +222,8 @@ class Settings(BaseSettings):
         "ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"
     ] = Field(
         "superfast",
-        description="x264 preset of the H.264 encoder, one per viewer that chose H.264 "
-        "(CPU per 608x720 frame here: superfast 4.4 ms, veryfast 6.5, medium 20; VP8 5)",
+        description="x264 preset of the H.264 encoder (one for all the viewers that chose "
+        "H.264); slower presets cost more CPU per frame (medium about 4-5x superfast)",
     )
     zero_playout_delay: bool = Field(
         True,
