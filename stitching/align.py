@@ -202,7 +202,7 @@ class Aligner:
                 f"{MAX_HOLDOUT:g}): correspondences it was not fitted to disagree with the "
                 "warp; retry with a static, well-textured scene in the shared view"
             )
-        df_mesh = unfolded(df_mesh, ff_size, df_valid, df_pts)
+        df_mesh = unfolded(df_mesh, ff_size, df_valid)
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
         occluded = occluded_in_df(ff, df, df_mesh, df_valid)
         model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid & ~occluded)

@@ -221,20 +221,10 @@ def overlap_vertices(positions, step, ff_size, df_valid) -> np.ndarray:
     return (lands & grown[yi, xi]).reshape(rows, cols)
 
 
-def unfolded(
-    df_mesh: MeshWarp, ff_size, df_valid: np.ndarray, df_pts: np.ndarray | None = None
-) -> MeshWarp:
-    """``df_mesh`` (in FF px) with its folds opened (:func:`untangled`) wherever the
-    correspondences do not fix the map: every vertex within one cell of the overlap stays,
-    or, given the DF correspondences ``df_pts``, every overlap vertex within ``2 * step`` px
-    of one (elsewhere in the overlap the warp is an extrapolation, which may fold too)."""
+def unfolded(df_mesh: MeshWarp, ff_size, df_valid: np.ndarray) -> MeshWarp:
+    """``df_mesh`` (in FF px) with its folds outside the overlap opened (:func:`untangled`);
+    every vertex within one cell of the overlap stays, so the alignment there is kept."""
     overlap = overlap_vertices(df_mesh.vertices, df_mesh.step, ff_size, df_valid)
-    if df_pts is not None:
-        rows, cols = overlap.shape
-        seeds = np.ones((rows, cols), np.uint8)
-        at = np.clip(np.round(df_pts / df_mesh.step).astype(int), 0, [cols - 1, rows - 1])
-        seeds[at[:, 1], at[:, 0]] = 0
-        overlap &= cv2.distanceTransform(seeds, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= 2
     kept = cv2.dilate(overlap.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     return MeshWarp(df_mesh.image_size, df_mesh.step, untangled(df_mesh.vertices, kept))
 
