@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -230,17 +231,145 @@ def add_stitch_command(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+@dataclass
+class _StitchRun:
+    """The state of one ``telestitch stitch`` run: readers, stitcher, writer, progress, timing.
+
+    ``run()`` stitches the pairs (it may raise; ``code`` and ``done`` say how far it got),
+    ``close()`` releases everything (always called), ``report()`` prints the summary.
+    """
+
+    args: argparse.Namespace
+    out_path: Path
+    model: object = None
+    image_out: bool = False
+    readers: list = field(default_factory=list)
+    writer: object = None
+    bar: object = None
+    stitcher: object = None
+    done: int = 0
+    code: int = EXIT_OK
+    started: float = field(default_factory=time.perf_counter)
+    stitch_seconds: list[float] = field(default_factory=list)
+    align_seconds: float = 0.0
+    stats: object = None
+
+    def run(self) -> None:
+        from .video import PairingStats, VideoReader, pair_frames
+
+        args = self.args
+        self.stats = PairingStats()
+        ff_reader = VideoReader(args.ff, name="FF")
+        self.readers.append(ff_reader)
+        df_reader = VideoReader(args.df, name="DF")
+        self.readers.append(df_reader)
+        pairs = pair_frames(ff_reader, df_reader, args.max_skew, args.df_offset, self.stats)
+        total = ff_reader.frame_count
+        if args.max_frames:
+            total = min(total or args.max_frames, args.max_frames)
+        for ff, df in pairs:
+            if self.stitcher is None:
+                self.start(ff, df, ff_reader.fps, total)
+            if self.put(ff, df):
+                break
+        if self.stitcher is None:
+            _err("no frame pair to stitch (no DF frame within --max-skew of an FF frame?)")
+            self.code = EXIT_FAILED
+
+    def start(self, ff, df, fps, total) -> None:
+        """On the first pair: align (unless a model was given), make the stitcher, the writer
+        and the progress bar."""
+        from tqdm import tqdm
+
+        from . import align
+        from .stitcher import Stitcher
+        from .video import VideoWriter
+
+        args = self.args
+        if self.model is None:
+            t0 = time.perf_counter()
+            self.model = align(ff.image, df.image)
+            self.align_seconds = time.perf_counter() - t0
+            model = self.model
+            print(
+                f"aligned on the first frames: canvas {model.canvas_size[0]}x"
+                f"{model.canvas_size[1]}, {model.stats.get('inliers')} inliers, "
+                f"residual {model.stats.get('residual_px', float('nan')):.2f} px",
+                file=sys.stderr,
+            )
+        self.stitcher = Stitcher(self.model, temporal=not args.no_temporal)
+        if not self.image_out:
+            self.writer = VideoWriter(
+                self.out_path,
+                self.model.canvas_size,
+                fps or 30.0,
+                codec=args.codec,
+                crf=args.crf,
+                preset=args.preset,
+            )
+        self.bar = tqdm(
+            total=total,
+            unit="frame",
+            disable=args.quiet or self.image_out,
+            dynamic_ncols=True,
+            desc="stitch",
+        )
+
+    def put(self, ff, df) -> bool:
+        """Stitch one pair and write it; True when no more pairs are wanted."""
+        t0 = time.perf_counter()
+        frame = self.stitcher.stitch(ff.image, df.image)
+        self.stitch_seconds.append(time.perf_counter() - t0)
+        if self.image_out:
+            if not cv2.imwrite(str(self.out_path), frame):
+                raise OSError(f"cannot write {self.out_path}")
+            self.done = 1
+            return True
+        self.writer.write(frame)
+        self.done += 1
+        self.bar.update(1)
+        return bool(self.args.max_frames and self.done >= self.args.max_frames)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        for r in self.readers:
+            r.close()
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            except (OSError, RuntimeError) as exc:
+                if self.code in (EXIT_OK, EXIT_INTERRUPTED):
+                    _err(str(exc))
+                    self.code = EXIT_FAILED
+
+    def report(self) -> None:
+        elapsed = time.perf_counter() - self.started - self.align_seconds
+        if not (self.done and self.code in (EXIT_OK, EXIT_INTERRUPTED)):
+            return
+        done, stats, align_s = self.done, self.stats, self.align_seconds
+        fps = done / elapsed if elapsed > 0 else float("inf")
+        secs = self.stitch_seconds
+        med = 1e3 * float(np.median(secs)) if secs else float("nan")
+        print(
+            f"{done} frames -> {self.out_path} in {elapsed:.2f} s: {fps:.1f} fps including decode "
+            f"and encode (stitch {med:.2f} ms/frame median"
+            + (f"; alignment {align_s:.2f} s not counted)" if align_s else ")")
+        )
+        if stats.dropped or stats.ended_early:
+            print(
+                f"  {stats.dropped} FF frames without a DF frame within {self.args.max_skew} s"
+                + ("; DF ended before FF" if stats.ended_early else "")
+            )
+
+
 def run_stitch(args) -> int:
     import av
-    from tqdm import tqdm
 
-    from . import align
     from .model import AlignmentModel
-    from .stitcher import Stitcher
-    from .video import PairingStats, VideoReader, VideoWriter, is_image_path, pair_frames
+    from .video import is_image_path
 
     out_path = Path(args.output)
-    image_out = is_image_path(out_path)
     if not out_path.parent.is_dir():
         _err(f"cannot write {out_path}: no directory {out_path.parent}")
         return EXIT_FAILED
@@ -251,103 +380,19 @@ def run_stitch(args) -> int:
         except AlignmentError as exc:
             _err(str(exc))
             return EXIT_ALIGN
-    readers = []
-    writer = None
-    bar = None
-    done = 0
-    code = EXIT_OK
-    started = time.perf_counter()
-    stitch_seconds = []
-    align_seconds = 0.0
-    stats = PairingStats()
+    run = _StitchRun(args, out_path, model, image_out=is_image_path(out_path))
     try:
-        ff_reader = VideoReader(args.ff, name="FF")
-        readers.append(ff_reader)
-        df_reader = VideoReader(args.df, name="DF")
-        readers.append(df_reader)
-        pairs = pair_frames(ff_reader, df_reader, args.max_skew, args.df_offset, stats)
-        total = ff_reader.frame_count
-        if args.max_frames:
-            total = min(total or args.max_frames, args.max_frames)
-        stitcher = None
-        for ff, df in pairs:
-            if stitcher is None:
-                if model is None:
-                    t0 = time.perf_counter()
-                    model = align(ff.image, df.image)
-                    align_seconds = time.perf_counter() - t0
-                    print(
-                        f"aligned on the first frames: canvas {model.canvas_size[0]}x"
-                        f"{model.canvas_size[1]}, {model.stats.get('inliers')} inliers, "
-                        f"residual {model.stats.get('residual_px', float('nan')):.2f} px",
-                        file=sys.stderr,
-                    )
-                stitcher = Stitcher(model, temporal=not args.no_temporal)
-                if not image_out:
-                    writer = VideoWriter(
-                        out_path,
-                        model.canvas_size,
-                        ff_reader.fps or 30.0,
-                        codec=args.codec,
-                        crf=args.crf,
-                        preset=args.preset,
-                    )
-                bar = tqdm(
-                    total=total,
-                    unit="frame",
-                    disable=args.quiet or image_out,
-                    dynamic_ncols=True,
-                    desc="stitch",
-                )
-            t0 = time.perf_counter()
-            frame = stitcher.stitch(ff.image, df.image)
-            stitch_seconds.append(time.perf_counter() - t0)
-            if image_out:
-                if not cv2.imwrite(str(out_path), frame):
-                    raise OSError(f"cannot write {out_path}")
-                done = 1
-                break
-            writer.write(frame)
-            done += 1
-            bar.update(1)
-            if args.max_frames and done >= args.max_frames:
-                break
-        if stitcher is None:
-            _err("no frame pair to stitch (no DF frame within --max-skew of an FF frame?)")
-            code = EXIT_FAILED
+        run.run()
     except KeyboardInterrupt:
-        _err(f"interrupted after {done} frames; finishing {out_path}")
-        code = EXIT_INTERRUPTED
+        _err(f"interrupted after {run.done} frames; finishing {out_path}")
+        run.code = EXIT_INTERRUPTED
     except (AlignmentError, FrameSizeError) as exc:
         _err(str(exc))
-        code = EXIT_ALIGN
+        run.code = EXIT_ALIGN
     except (OSError, ValueError, RuntimeError, av.error.FFmpegError) as exc:
         _err(str(exc))
-        code = EXIT_FAILED
+        run.code = EXIT_FAILED
     finally:
-        if bar is not None:
-            bar.close()
-        for r in readers:
-            r.close()
-        if writer is not None:
-            try:
-                writer.close()
-            except (OSError, RuntimeError) as exc:
-                if code in (EXIT_OK, EXIT_INTERRUPTED):
-                    _err(str(exc))
-                    code = EXIT_FAILED
-    elapsed = time.perf_counter() - started - align_seconds
-    if done and code in (EXIT_OK, EXIT_INTERRUPTED):
-        fps = done / elapsed if elapsed > 0 else float("inf")
-        med = 1e3 * float(np.median(stitch_seconds)) if stitch_seconds else float("nan")
-        print(
-            f"{done} frames -> {out_path} in {elapsed:.2f} s: {fps:.1f} fps including decode "
-            f"and encode (stitch {med:.2f} ms/frame median"
-            + (f"; alignment {align_seconds:.2f} s not counted)" if align_seconds else ")")
-        )
-        if stats.dropped or stats.ended_early:
-            print(
-                f"  {stats.dropped} FF frames without a DF frame within {args.max_skew} s"
-                + ("; DF ended before FF" if stats.ended_early else "")
-            )
-    return code
+        run.close()
+    run.report()
+    return run.code

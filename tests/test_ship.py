@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -120,57 +121,92 @@ def build_context(dest: Path) -> Path:
     return dest
 
 
+def split_commands(run_args: str) -> list[list[str]]:
+    """A RUN line's shell words, split at ``&&`` into one argv per command."""
+    commands, current = [], []
+    for token in [*shlex.split(run_args), "&&"]:
+        if token == "&&":
+            commands.append(current)
+            current = []
+        else:
+            current.append(token)
+    return commands
+
+
+def pip_argv(command: list[str], venv: Path) -> list[str] | None:
+    """``venv``'s python running a ``pip install`` command, or None if it is not one."""
+    if command[:2] == ["pip", "install"]:
+        return [str(venv / "bin" / "python"), "-m", "pip", *command[1:]]
+    if command[:4] == ["python", "-m", "pip", "install"]:
+        return [str(venv / "bin" / "python"), *command[1:]]
+    return None
+
+
+@dataclass
+class Replay:
+    """The state of a Dockerfile replay: where the image is, its WORKDIR and ENV, what ran."""
+
+    context: Path
+    image: Path
+    venv: Path
+    workdir: str = "/"
+    env: dict = field(default_factory=clean_env)
+    ran: list = field(default_factory=list)
+
+    def inside(self, path: str) -> Path:
+        full = path if path.startswith("/") else f"{self.workdir.rstrip('/')}/{path}"
+        return self.image / full.lstrip("/")
+
+    def workdir_step(self, args: str) -> None:
+        self.workdir = args if args.startswith("/") else f"{self.workdir.rstrip('/')}/{args}"
+        self.inside(self.workdir).mkdir(parents=True, exist_ok=True)
+
+    def env_step(self, args: str) -> None:
+        self.env.update(dict(item.split("=", 1) for item in shlex.split(args)))
+
+    def copy_step(self, word: str, args: str) -> None:
+        parts = json.loads(args) if args.startswith("[") else shlex.split(args)
+        assert not any(p.startswith("--from") for p in parts), "multi-stage: not replayed"
+        parts = [p for p in parts if not p.startswith("--")]
+        *sources, dest = parts
+        many = len(sources) > 1 or dest.endswith("/")
+        for src in sources:
+            origin = self.context / src
+            assert origin.exists(), f"{word} {src}: not in the build context"
+            if origin.is_dir():
+                shutil.copytree(origin, self.inside(dest), dirs_exist_ok=True)
+            else:
+                target = self.inside(dest) / origin.name if many else self.inside(dest)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(origin, target)
+
+    def run_step(self, args: str) -> None:
+        for command in split_commands(args):
+            argv = pip_argv(command, self.venv)
+            if argv is None:
+                continue
+            argv = argv[:3] + [str(self.inside(a)) if a.startswith("/") else a for a in argv[3:]]
+            subprocess.run(
+                argv, cwd=self.inside(self.workdir), env=self.env, check=True, timeout=600
+            )
+            self.ran.append(argv)
+
+
 def replay_install(context: Path, image: Path, venv: Path) -> list[list[str]]:
     """Replay the Dockerfile's COPY, WORKDIR and ENV steps into ``image`` (the image's root
     directory) and run its ``pip install`` commands with ``venv``'s pip, paths mapped into
     ``image``. Any other RUN step (user, rm) is left out. The commands run, as argv."""
-    workdir, env, ran = "/", clean_env(), []
-
-    def inside(path: str) -> Path:
-        full = path if path.startswith("/") else f"{workdir.rstrip('/')}/{path}"
-        return image / full.lstrip("/")
-
+    replay = Replay(context, image, venv)
     for word, args in instructions(DOCKERFILE.read_text()):
         if word == "WORKDIR":
-            workdir = args if args.startswith("/") else f"{workdir.rstrip('/')}/{args}"
-            inside(workdir).mkdir(parents=True, exist_ok=True)
+            replay.workdir_step(args)
         elif word == "ENV":
-            env.update(dict(item.split("=", 1) for item in shlex.split(args)))
+            replay.env_step(args)
         elif word in ("COPY", "ADD"):
-            parts = json.loads(args) if args.startswith("[") else shlex.split(args)
-            assert not any(p.startswith("--from") for p in parts), "multi-stage: not replayed"
-            parts = [p for p in parts if not p.startswith("--")]
-            *sources, dest = parts
-            many = len(sources) > 1 or dest.endswith("/")
-            for src in sources:
-                origin = context / src
-                assert origin.exists(), f"{word} {src}: not in the build context"
-                if origin.is_dir():
-                    shutil.copytree(origin, inside(dest), dirs_exist_ok=True)
-                else:
-                    target = inside(dest) / origin.name if many else inside(dest)
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(origin, target)
+            replay.copy_step(word, args)
         elif word == "RUN" and "pip install" in args:
-            tokens = shlex.split(args)
-            commands, current = [], []
-            for token in [*tokens, "&&"]:
-                if token == "&&":
-                    commands.append(current)
-                    current = []
-                else:
-                    current.append(token)
-            for command in commands:
-                if command[:2] == ["pip", "install"]:
-                    argv = [str(venv / "bin" / "python"), "-m", "pip", *command[1:]]
-                elif command[:4] == ["python", "-m", "pip", "install"]:
-                    argv = [str(venv / "bin" / "python"), *command[1:]]
-                else:
-                    continue
-                argv = argv[:3] + [str(inside(a)) if a.startswith("/") else a for a in argv[3:]]
-                subprocess.run(argv, cwd=inside(workdir), env=env, check=True, timeout=600)
-                ran.append(argv)
-    return ran
+            replay.run_step(args)
+    return replay.ran
 
 
 # --- hadolint and the Dockerfile's promises -------------------------------------------------
