@@ -293,27 +293,24 @@ def test_slow_image_install_then_serve_check_on_the_demo(tmp_path):
     elsewhere.mkdir()
     state = tmp_path / "state"
     env = clean_env(TELESTITCH_STATE_DIR=str(state))
-    where = subprocess.run(
-        [str(venv / "bin" / "python"), "-c", "import server; print(server.__file__)"],
-        cwd=elsewhere,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    ).stdout.strip()
+
+    def run(*argv: str, **kw) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [str(venv / "bin" / argv[0]), *argv[1:]],
+            cwd=elsewhere,
+            env=env,
+            capture_output=True,
+            text=True,
+            **kw,
+        )
+
+    where = run("python", "-c", "import server; print(server.__file__)", check=True, timeout=60)
+    where = where.stdout.strip()
     site = Path(where).parent.parent
     assert site.is_relative_to(venv), f"the installed package is not used: {where}"
     assert (site / "web" / "index.html").is_file(), "web/ is not in the installed package"
 
-    result = subprocess.run(
-        [str(venv / "bin" / "telestitch"), "serve", "--check"],
-        cwd=elsewhere,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run("telestitch", "serve", "--check", timeout=300)
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
     assert "camera ff (demo): ok, 640x480, 30 fps" in out

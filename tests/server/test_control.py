@@ -255,12 +255,18 @@ def test_the_watchdog_stops_the_robot_while_the_event_loop_is_blocked():
     assert hub.watchdog_stops == 1
 
 
-def test_stop_halts_at_once_and_cancels_the_goal():
+def _holding_a_goal():
+    """A hub whose one client holds the controls and has tapped a goal at (300, 500)."""
     hub = with_view(make_hub())
     c = hub.connect(None)
     send(hub, c, type="take")
     send(hub, c, type="goto", u=300, v=500)
     assert hub.goal is not None
+    return hub, c
+
+
+def test_stop_halts_at_once_and_cancels_the_goal():
+    hub, c = _holding_a_goal()
     for _ in range(10):
         time.sleep(0.02)
         hub._step(time.monotonic())
@@ -435,11 +441,7 @@ def test_a_viewer_never_moves_the_robot_and_the_driver_stays_within_limits(linea
 
 
 def test_a_new_command_cancels_the_goal():
-    hub = with_view(make_hub())
-    c = hub.connect(None)
-    send(hub, c, type="take")
-    send(hub, c, type="goto", u=300, v=500)
-    assert hub.goal is not None
+    hub, c = _holding_a_goal()
     send(hub, c, type="drive", linear=0.0, angular=0.3)
     assert hub.goal is None and hub._drive == (0.0, 0.3)
     send(hub, c, type="goto", u=300, v=500)

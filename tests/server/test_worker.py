@@ -4,6 +4,7 @@ banner, a new model swapped in (or refused, keeping the old), restarted when it 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -155,16 +156,24 @@ def test_one_camera_down_goes_on_alone_with_a_banner(client, rig, carpark_model_
     frame = _next(client, frame.seq, mode="stitched")  # recovers by itself
 
 
-def test_frames_of_another_size_are_resized_to_the_model(client, rig, carpark, carpark_model_file):
-    seq = _use(client, "m1", carpark_model_file).seq
-    big = {n: cv2.resize(im, (1280, 960)) for n, im in zip(("ff", "df"), carpark, strict=True)}
+@contextlib.contextmanager
+def _resized(rig, carpark, size):
+    """Inside the block the rig's cameras give the carpark pair resized to ``size`` (w, h)."""
     old = dict(rig.images)
-    rig.images.update(big)
+    rig.images.update(
+        {n: cv2.resize(im, size) for n, im in zip(("ff", "df"), carpark, strict=True)}
+    )
     try:
-        frame = _next(client, seq + 3, mode="stitched")
-        assert client.stats.errors == 0
+        yield
     finally:
         rig.images.update(old)
+
+
+def test_frames_of_another_size_are_resized_to_the_model(client, rig, carpark, carpark_model_file):
+    seq = _use(client, "m1", carpark_model_file).seq
+    with _resized(rig, carpark, (1280, 960)):
+        frame = _next(client, seq + 3, mode="stitched")
+        assert client.stats.errors == 0
     assert frame.model_id == "m1"
 
 
@@ -200,15 +209,10 @@ def test_a_dead_worker_is_restarted_with_its_model(client, carpark_model_file):
 
 def test_frames_of_another_aspect_are_flagged(client, rig, carpark, carpark_model_file):
     seq = _use(client, "m1", carpark_model_file).seq
-    wide = {n: cv2.resize(im, (1280, 720)) for n, im in zip(("ff", "df"), carpark, strict=True)}
-    old = dict(rig.images)
-    rig.images.update(wide)
-    try:
+    with _resized(rig, carpark, (1280, 720)):
         frame = _next(client, seq + 3, mode="stitched")
         band = frame.bgr()[:20].reshape(-1, 3).mean(axis=0)
         assert band[2] > band[0] + 40  # a banner: realign, the model is for another size
-    finally:
-        rig.images.update(old)
     frame = _next(client, frame.seq + 3, mode="stitched")
     band = frame.bgr()[:20].reshape(-1, 3).mean(axis=0)
     assert not band[2] > band[0] + 40
