@@ -14,18 +14,18 @@ import sys
 import urllib.error
 import urllib.request
 
-from .serve import urls
+from .serve import settings_parser, urls
 from .settings import SettingsError, load_settings
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser(
+    p = settings_parser(
+        sub,
         "health",
-        help="check that a running service produces frames (exit 0) or not (exit 1)",
-        description="GET /api/health of a running service. Without --url the address comes "
-        "from the same settings as `telestitch serve` (TELESTITCH_* variables, config file).",
+        "check that a running service produces frames (exit 0) or not (exit 1)",
+        "GET /api/health of a running service. Without --url the address comes from the same "
+        "settings as `telestitch serve` (TELESTITCH_* variables, config file).",
     )
-    p.add_argument("--config", metavar="FILE", help="TOML or JSON settings file")
     p.add_argument("--port", type=int, help="HTTP port (default: the settings' port)")
     p.add_argument("--url", help="the service's base URL, e.g. http://robot:8080")
     p.add_argument(

@@ -12,14 +12,24 @@ import sys
 from .settings import Settings, SettingsError, load_settings
 
 
-def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser(
-        "serve",
-        help="run the live service (WebRTC video, REST); the embedded demo by default",
-        description="Run the live service. Settings come from TELESTITCH_* environment "
-        "variables, an optional TOML/JSON config file and these options.",
-    )
+def settings_parser(
+    sub: argparse._SubParsersAction, name: str, help: str, description: str
+) -> argparse.ArgumentParser:
+    """The sub-command ``name`` with the ``--config`` option of the commands that read the
+    service's settings (``serve``, ``health``)."""
+    p = sub.add_parser(name, help=help, description=description)
     p.add_argument("--config", metavar="FILE", help="TOML or JSON settings file")
+    return p
+
+
+def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = settings_parser(
+        sub,
+        "serve",
+        "run the live service (WebRTC video, REST); the embedded demo by default",
+        "Run the live service. Settings come from TELESTITCH_* environment variables, an "
+        "optional TOML/JSON config file and these options.",
+    )
     p.add_argument("--host", help="address to listen on (default 0.0.0.0)")
     p.add_argument("--port", type=int, help="HTTP port (default 8080)")
     p.add_argument(
