@@ -213,7 +213,10 @@ class Settings(BaseSettings):
         ["VP8", "H264"], min_length=1, description="Video codecs offered, in preference order"
     )
     bitrate: int = Field(
-        2_500_000, ge=100_000, le=50_000_000, description="Start video bitrate of each codec's encoder (bit/s)"
+        2_500_000,
+        ge=100_000,
+        le=50_000_000,
+        description="Start video bitrate of each codec's encoder (bit/s)",
     )
     max_bitrate: int = Field(
         6_000_000, ge=100_000, le=50_000_000, description="Largest video bitrate (bit/s)"
