@@ -8,9 +8,9 @@ the adaptation.
 - ``aiortc.codecs.h264`` / ``vpx`` ``DEFAULT_BITRATE``, ``MAX_BITRATE``, ``MIN_BITRATE``: the
   encoders' bitrates (bit/s), module constants in aiortc.
 - ``aiortc.rtcrtpsender.get_encoder``: wrapped, so that H.264 senders get
-  :class:`PresetH264Encoder`: aiortc opens libx264 at x264's default preset, "medium" (about
-  20 ms of CPU per 608x720 frame here, against 4.4 ms at "superfast" for the same bitrate
-  within 10 %), and its ``H264Encoder`` keeps the PyAV context in ``codec``.
+  :class:`PresetH264Encoder`: aiortc opens libx264 at x264's default preset, "medium"
+  (several times the CPU per frame of "superfast" for about the same bitrate), and its
+  ``H264Encoder`` keeps the PyAV context in ``codec``.
 - ``aiortc.codecs.HEADER_EXTENSIONS["video"]``: the RTP header extensions aiortc answers
   with; the playout-delay extension is added (zero playout delay: Chromium then renders each
   frame at once instead of holding it in its jitter buffer).

@@ -231,7 +231,7 @@ class Settings(BaseSettings):
     zero_playout_delay: bool = Field(
         True,
         description="Ask the browser to show each frame as soon as it is decoded (RTP "
-        "playout-delay extension, min = max = 0: no jitter buffer, ~20-30 ms less latency); "
+        "playout-delay extension, min = max = 0: no jitter buffer, so less latency); "
         "false leaves the browser's adaptive jitter buffer, smoother on a lossy network",
     )
     ice_servers: list[IceServer] = Field(

@@ -8,8 +8,8 @@ per codec (``server.encoding``).
   only ever gets the newest frame: stale frames are dropped, never queued.
 - Zero playout delay (``Settings.zero_playout_delay``): every RTP packet carries the
   playout-delay header extension with min = max = 0, which Chromium takes as "render at
-  once": no jitter buffer (19-27 ms measured on loopback without it), so lower latency and
-  no frame held back and then shown in the same display refresh as the next one. aiortc does
+  once": no jitter buffer, so lower latency and no frame held back and then shown in the
+  same display refresh as the next one. aiortc does
   not know this extension: it is added to the extensions aiortc answers with, and each
   sender's extension map writes it.
 - The encoders do no conversion: the frame was stitched, converted to I420 and wrapped in an

@@ -116,8 +116,8 @@ class Renderer:
     their image bounding rectangles only) and two remaps per view. The background of the
     last pose is kept, so a static head with moving obstacles re-renders only the
     obstacles' rectangle. ``parallel=True`` renders the DF in a worker thread while the
-    calling thread renders the FF (NumPy and OpenCV release the GIL): about half the wall
-    time on two idle cores. Not thread-safe: one Renderer per thread.
+    calling thread renders the FF (NumPy and OpenCV release the GIL), so on two cores the
+    views render at once. Not thread-safe: one Renderer per thread.
     """
 
     def __init__(self, rig: Rig, parallel: bool = False):
