@@ -126,11 +126,7 @@ def _project(params: np.ndarray, points: np.ndarray, family: str) -> np.ndarray:
         else:
             a = np.where(v[..., 2] > 1e-6, rxy / v[..., 2], np.inf)
         if family == "division":
-            # r_u = r_d / (1 + k r_d^2) inverted: the root of k r_u r_d^2 - r_d + r_u = 0
-            # near r_u; no image where the discriminant is negative.
-            k = b[:, 0, None]
-            disc = 1.0 - 4.0 * k * a * a
-            r = np.where(np.abs(k * a) > 1e-12, (1 - np.sqrt(disc)) / (2 * k * a), a)
+            r, disc = _division_distorted(b[:, 0, None], a)
             limit = np.full(len(P), np.inf)
             a = np.where(disc >= 0, a, np.inf)
         else:
@@ -173,8 +169,7 @@ class _Objective:
 
     def residuals(self, params: np.ndarray) -> np.ndarray:
         """(K, 2N) reprojection residuals of K parameter sets (1000 px where unmapped)."""
-        r = _project(params, self.df_pts, self.family) - self.ff_pts
-        return np.nan_to_num(r.reshape(len(params), -1), nan=1e3)
+        return _residuals(params, self.df_pts, self.ff_pts, self.family)
 
     def cost(self, r: np.ndarray, params: np.ndarray) -> float:
         a = np.abs(r)
@@ -265,9 +260,8 @@ def _generic_start(rotation_only: np.ndarray, family: str) -> np.ndarray:
     k = p[RADIAL.start]
     theta = np.linspace(0.01, np.radians(70.0), 60)
     ru = np.tan(theta)
-    disc = 1.0 - 4.0 * k * ru * ru
+    rd, disc = _division_distorted(k, ru)
     ok = disc > 0
-    rd = np.where(np.abs(k * ru) > 1e-12, (1 - np.sqrt(np.maximum(disc, 0))) / (2 * k * ru), ru)
     a = theta if family == "angular" else ru
     basis = np.stack([a, a**3, a**5, a**7], axis=1)[ok]
     coef = np.linalg.lstsq(basis, rd[ok], rcond=None)[0]
@@ -322,7 +316,7 @@ def fit_lens_prior(
     if family != "division":
         p = _generic_start(p, family)
         p = _objective(df_pts, ff_pts, family, p, df_size, ff_size).refine(p, iterations)[0]
-    fitted = _accepted(p, _capped_rms(_residual(p, df_pts, ff_pts, family)), family)
+    fitted = _accepted(p, _capped_rms(_residuals(p[None], df_pts, ff_pts, family)[0]), family)
     if fitted is None:
         return None
     keep = ~fitted.outliers(df_pts, ff_pts)
@@ -332,8 +326,22 @@ def fit_lens_prior(
     return _accepted(*trimmed.refine(p, iterations // 2), family) or fitted
 
 
-def _residual(p, df_pts, ff_pts, family) -> np.ndarray:
-    return np.nan_to_num((_project(p[None], df_pts, family)[0] - ff_pts).ravel(), nan=1e3)
+def _residuals(params, df_pts, ff_pts, family) -> np.ndarray:
+    """(K, 2N) reprojection residuals (FF px) of K parameter sets, 1000 px where unmapped."""
+    r = _project(params, df_pts, family) - ff_pts
+    return np.nan_to_num(r.reshape(len(params), -1), nan=1e3)
+
+
+def _division_distorted(k, r_u) -> tuple[np.ndarray, np.ndarray]:
+    """(r_d, discriminant): r_u = r_d / (1 + k r_d^2) inverted, the root of
+    k r_u r_d^2 - r_d + r_u = 0 near r_u (radii in units of the focal length). There is no
+    root where the discriminant 1 - 4 k r_u^2 is negative."""
+    disc = 1.0 - 4.0 * k * r_u * r_u
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r_d = np.where(
+            np.abs(k * r_u) > 1e-12, (1 - np.sqrt(np.maximum(disc, 0))) / (2 * k * r_u), r_u
+        )
+    return r_d, disc
 
 
 def _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations) -> str:
@@ -351,7 +359,7 @@ def _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations) -> str:
         objective = _objective(fit_df, fit_ff, family, p, df_size, ff_size)
         scores[family] = objective.refine(p, iterations // 2)[0]
     errors = {
-        family: _capped_rms(_residual(p, df_pts[held], ff_pts[held], family), cap=20.0)
+        family: _capped_rms(_residuals(p[None], df_pts[held], ff_pts[held], family)[0], cap=20.0)
         for family, p in scores.items()
     }
     best = min(("radial", "angular"), key=errors.get)
