@@ -19,7 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from .settings import CameraSpec, Settings
+from .camera_uri import CameraSpec
+from .settings import Settings
 
 #: Extra seconds allowed past a camera's own open and read timeouts before it is given up.
 GRACE_S = 5.0

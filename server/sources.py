@@ -24,7 +24,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .settings import CameraSpec, Settings
+from .camera_uri import CameraSpec
+from .settings import Settings
 
 log = logging.getLogger(__name__)
 

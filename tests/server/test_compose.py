@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
+from server.camera_uri import CameraSpec
 from server.compose import banner, preview, to_size
 from server.pairing import Pairer
-from server.settings import CameraSpec
 from server.sources import CameraFeed, CameraState
 from stitching.images import fit_size
 

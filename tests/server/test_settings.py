@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from server.settings import CameraSpec, SettingsError, load_settings, parse_camera_uri
+from server.camera_uri import CameraSpec, parse_camera_uri
+from server.settings import SettingsError, load_settings
 
 from .harness import ROOT
 

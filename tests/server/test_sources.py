@@ -10,7 +10,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from server.settings import load_settings, parse_camera_uri
+from server.camera_uri import parse_camera_uri
+from server.settings import load_settings
 from server.sources import (
     CameraFeed,
     CameraState,

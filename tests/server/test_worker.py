@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import stitching
+from server.camera_uri import CameraSpec
 from server.pairing import Pairer
-from server.settings import CameraSpec
 from server.sources import CameraFeed, CameraState, FrameBus
 from server.worker import OutputFrame, WorkerClient
 from stitching.images import fit_size
