@@ -24,6 +24,7 @@ RUN pip install --no-cache-dir --require-hashes --no-deps -r /tmp/telestitch/req
 COPY pyproject.toml README.md /tmp/telestitch/
 COPY stitching /tmp/telestitch/stitching
 COPY server /tmp/telestitch/server
+COPY bench /tmp/telestitch/bench
 COPY web /tmp/telestitch/web
 RUN pip install --no-cache-dir --no-deps --no-build-isolation /tmp/telestitch \
     && pip check \

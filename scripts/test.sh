@@ -8,5 +8,5 @@ export TELESTITCH_SYSTEM_PACKAGES="${TELESTITCH_SYSTEM_PACKAGES:-chromium python
 source "$ROOT/scripts/setup.sh"
 cd "$ROOT"
 "$VENV/bin/ruff" check .
-"$VENV/bin/ruff" format --check stitching server tests
+"$VENV/bin/ruff" format --check stitching server bench tests
 "$VENV/bin/python" -m pytest "$@"

@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bench import align as bench_align
+from bench import drive as bench_drive
+from bench import safety as bench_safety
+from bench import serve as bench_serve
+from bench import stitch as bench_stitch
 from stitching import commands as stitching_commands
-from stitching.bench import align as bench_align
-from stitching.bench import drive as bench_drive
-from stitching.bench import stitch as bench_stitch
 
 from . import health as health_command
 from . import serve as serve_command
-from .bench import safety as bench_safety
-from .bench import serve as bench_serve
 from .control import command as ground_command
 
 

@@ -1,4 +1,4 @@
-"""Each stitched frame encoded once per codec, for every viewer of that codec (issue 16).
+"""Each stitched frame encoded once per codec, for every viewer of that codec.
 
 :class:`CodecStream` runs one encoder (aiortc's own, as a sender would make it, with the
 settings' bitrate and preset) in a thread of its own and publishes each

@@ -11,6 +11,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .dlt import apply_homography
+from .errors import AlignmentError
+from .images import valid_mask
 from .mesh import MeshWarp
 
 #: Distance (px) from any true correspondence beyond which a pixel counts as far field.
@@ -118,3 +121,50 @@ def seam_jitter(masks: list[np.ndarray]) -> float:
     """Mean, over consecutive frame pairs, of the pixels whose seam label flips, per column."""
     flips = [np.count_nonzero(a != b) / a.shape[1] for a, b in zip(masks, masks[1:], strict=False)]
     return float(np.mean(flips)) if flips else 0.0
+
+
+def global_homography(matches, ff_size, df_size) -> MeshPair | None:
+    """The reference warp: FF as it is, DF by one SIFT + MAGSAC homography fitted to the
+    putative ``matches`` (None if MAGSAC finds none)."""
+    homography, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
+    if homography is None:
+        return None
+    return MeshPair(
+        MeshWarp.from_function(ff_size, 8, lambda q: q),
+        MeshWarp.from_function(df_size, 8, lambda p: apply_homography(homography, p)),
+    )
+
+
+def overlap_ncc(model, ff: np.ndarray, df: np.ndarray) -> float:
+    """Normalised cross-correlation of the two warped grey images over their overlap on
+    ``model``'s canvas (NaN when they share under 100 pixels): the quality figure of a real
+    pair, which has no ground truth."""
+    a = cv2.cvtColor(model.warp("ff", ff), cv2.COLOR_BGR2GRAY).astype(np.float64)
+    b = cv2.cvtColor(model.warp("df", df), cv2.COLOR_BGR2GRAY).astype(np.float64)
+    both = model.coverage_mask("ff") & model.coverage_mask("df")
+    if both.sum() < 100:
+        return float("nan")
+    x, y = a[both] - a[both].mean(), b[both] - b[both].mean()
+    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+
+def overlap_ncc_against_global_homography(
+    ff: np.ndarray, df: np.ndarray
+) -> tuple[float, float | None]:
+    """Overlap NCC of :func:`stitching.align`'s model and of :func:`global_homography` on the
+    same putative matches; the second is None when MAGSAC finds no homography or its canvas
+    is refused. Raises :class:`AlignmentError` when the pair cannot be aligned."""
+    from .align import Aligner, canvas_model  # align imports this module
+
+    aligner = Aligner()
+    ours = overlap_ncc(aligner.align(ff, df), ff, df)
+    ff_valid, df_valid = valid_mask(ff), valid_mask(df)
+    matches, _ = aligner.match(ff, df, ff_valid, df_valid)
+    meshes = global_homography(matches, ff.shape[1::-1], df.shape[1::-1])
+    if meshes is None:
+        return ours, None
+    try:
+        reference = canvas_model(meshes.ff, meshes.df, ff_valid, df_valid)
+    except AlignmentError:
+        return ours, None
+    return ours, overlap_ncc(reference, ff, df)

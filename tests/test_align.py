@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import stitching
+from stitching import quality
 from stitching.align import canvas_model, check_residual
 from stitching.images import read_image
 from stitching.mesh import MeshWarp
@@ -116,15 +117,11 @@ def test_absurd_canvas_is_refused():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["football", "railtracks", "carpark"])
 def test_real_pairs_align_better_than_one_global_homography(name):
-    from stitching.bench.align import REAL_PAIRS, real_pairs
-
-    from .shared_data import data_path
-
-    files = {n: (a, b) for n, a, b in REAL_PAIRS}
-    folder = data_path(f"pairs/{files[name][0]}").parent
-    results = dict((n, (ours, ref)) for n, ours, ref in real_pairs(folder, only=name) if n == name)
-    ours, reference = results[name]
-    assert float(ours) > float(reference)
+    """Real photos have no ground truth: the figure is the NCC over the overlap (as in
+    ``telestitch bench align``), 640 px wide."""
+    ff, df = (real_image(f"pairs/{name}_{side}.jpg") for side in "ab")
+    ours, reference = quality.overlap_ncc_against_global_homography(ff, df)
+    assert reference is not None and ours > reference
 
 
 def test_fisheye_rim_pair_fails_clearly():

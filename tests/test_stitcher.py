@@ -433,8 +433,7 @@ def test_frames_do_not_depend_on_what_the_output_array_held():
     """A frame composed into a new array or a caller's ``out`` (here full of noise) equals the
     stitcher's own frame (``copy=False``), frame after frame (room_odd35: much of its canvas
     is empty): every pixel is written before it is read or returned."""
-    from stitching.bench.stitch import obstacle_frames
-    from stitching.scenes import RIGS, render_pair
+    from stitching.scenes import RIGS, moving_obstacle_sequence, render_pair
 
     rig = RIGS["room_odd35"]
     pair = render_pair(rig, noise_sigma=2, seed=1)
@@ -442,7 +441,9 @@ def test_frames_do_not_depend_on_what_the_output_array_held():
     own, fresh, into = (stitching.Stitcher(model) for _ in range(3))
     rng = np.random.default_rng(0)
     w, h = model.canvas_size
-    for k, (ff, df) in enumerate(obstacle_frames(rig, 20, 2.0, seed=0)):
+    for k, (ff, df) in enumerate(
+        moving_obstacle_sequence(rig, n_frames=20, noise_sigma=2.0, seed=0)
+    ):
         noise = rng.integers(0, 256, (h, w, 3), np.uint8)
         expected = own.stitch(ff, df, copy=False)
         np.testing.assert_array_equal(fresh.stitch(ff, df), expected, err_msg=f"frame {k}")

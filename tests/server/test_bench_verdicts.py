@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from server.bench import serve
+from bench import serve
 
 
 def _figures(**changes) -> dict:

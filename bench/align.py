@@ -20,13 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import quality
-from ..align import Aligner, canvas_model
-from ..dlt import apply_homography
-from ..errors import AlignmentError
-from ..images import read_image, valid_mask
-from ..integration import IntegratedWarp
-from ..mesh import MeshWarp
+from stitching import quality
+from stitching.align import Aligner
+from stitching.errors import AlignmentError
+from stitching.images import read_image, valid_mask
+from stitching.integration import IntegratedWarp
 
 #: The acceptance bounds, printed beside the figures.
 BOUNDS = {
@@ -108,18 +106,6 @@ def measure(rig_name: str, method: str, mapper, pair, seconds: float, seed: int 
     )
 
 
-def global_homography(matches, ff_size, df_size) -> quality.MeshPair | None:
-    """The reference warp: FF as it is, DF by one SIFT + MAGSAC homography (None if MAGSAC
-    finds none)."""
-    Hg, _ = cv2.findHomography(matches.df, matches.ff, cv2.USAC_MAGSAC, 3.0)
-    if Hg is None:
-        return None
-    return quality.MeshPair(
-        MeshWarp.from_function(ff_size, 8, lambda q: q),
-        MeshWarp.from_function(df_size, 8, lambda p: apply_homography(Hg, p)),
-    )
-
-
 def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
     """The global-homography and plain-APAP rows, on our putative matches."""
     ff_valid, df_valid = valid_mask(pair.ff), valid_mask(pair.df)
@@ -131,7 +117,7 @@ def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
     df_size = pair.df.shape[1::-1]
     rows = []
     t = time.perf_counter()
-    reference = global_homography(matches, ff_size, df_size)
+    reference = quality.global_homography(matches, ff_size, df_size)
     seconds = time.perf_counter() - t
     if reference is None:
         rows.append(Row(rig_name, "global H (MAGSAC)", error="MAGSAC found no homography"))
@@ -156,8 +142,8 @@ def run(
 ) -> list[Row]:
     """Rows of every rig x seed for telestitch (and, on seed 0, the paper's integration and
     the references)."""
-    from ..scenes import RIGS, Renderer, render_pair
-    from ..scenes.camera import random_response
+    from stitching.scenes import RIGS, Renderer, render_pair
+    from stitching.scenes.camera import random_response
 
     rows: list[Row] = []
     for name in rig_names or list(RIGS):
@@ -271,7 +257,7 @@ def add_command(bench_subparsers) -> None:
     p.add_argument(
         "--pairs",
         type=Path,
-        default=Path(__file__).resolve().parents[2] / "tests" / "data" / "pairs",
+        default=Path(__file__).resolve().parents[1] / "tests" / "data" / "pairs",
         help="folder of the real image pairs (default: the checkout's tests/data/pairs)",
     )
     p.set_defaults(func=main)
@@ -285,17 +271,6 @@ REAL_PAIRS = (
 )
 
 
-def overlap_ncc(model_or_pair, ff: np.ndarray, df: np.ndarray) -> float:
-    """Normalised cross-correlation of the two warped grey images over their overlap."""
-    a = cv2.cvtColor(model_or_pair.warp("ff", ff), cv2.COLOR_BGR2GRAY).astype(np.float64)
-    b = cv2.cvtColor(model_or_pair.warp("df", df), cv2.COLOR_BGR2GRAY).astype(np.float64)
-    both = model_or_pair.coverage_mask("ff") & model_or_pair.coverage_mask("df")
-    if both.sum() < 100:
-        return float("nan")
-    x, y = a[both] - a[both].mean(), b[both] - b[both].mean()
-    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
-
-
 def real_pairs(folder, only: str | None = None) -> list[tuple[str, str, str]]:
     """(pair, ours, global H) NCC over the overlap for the real pairs in ``folder``
     (or only the pair named ``only``)."""
@@ -305,22 +280,12 @@ def real_pairs(folder, only: str | None = None) -> list[tuple[str, str, str]]:
             continue
         ff, df = (_resized(read_image(folder / f)) for f in (a, b))
         try:
-            ours = overlap_ncc(Aligner().align(ff, df), ff, df)
-            ours_text = f"{ours:.3f}"
+            ours, reference = quality.overlap_ncc_against_global_homography(ff, df)
         except AlignmentError as exc:
             out.append((name, f"AlignmentError: {str(exc)[:70]}", "-"))
             continue
-        matches, _ = Aligner().match(ff, df, valid_mask(ff), valid_mask(df))
-        meshes = global_homography(matches, ff.shape[1::-1], df.shape[1::-1])
-        if meshes is None:
-            global_text = "MAGSAC found no homography"
-        else:
-            try:
-                reference = canvas_model(meshes.ff, meshes.df, valid_mask(ff), valid_mask(df))
-                global_text = f"{overlap_ncc(reference, ff, df):.3f}"
-            except AlignmentError as exc:
-                global_text = f"degenerate ({str(exc)[:30]})"
-        out.append((name, ours_text, global_text))
+        global_text = "no global homography" if reference is None else f"{reference:.3f}"
+        out.append((name, f"{ours:.3f}", global_text))
     return out
 
 

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .. import quality
-from ..align import align
-from ..errors import AlignmentError
+from stitching import quality
+from stitching.align import align
+from stitching.errors import AlignmentError
 
 #: Seconds one pair may take, and each further pair (the acceptance bounds).
 ONE_PAIR_S = 2.0
@@ -49,8 +49,8 @@ def drive_pairs(rig, frames: int, metres: float, seed: int):
     """``frames`` rendered pairs of ``rig`` at poses evenly spaced along ``metres`` straight
     ahead of the start pose, each view through a random camera response; the first pair's
     truth (true FF and DF pixel of each point both see)."""
-    from ..scenes import Pose, Renderer, render_pair
-    from ..scenes.camera import random_response
+    from stitching.scenes import Pose, Renderer, render_pair
+    from stitching.scenes.camera import random_response
 
     renderer = Renderer(rig)
     rng = np.random.default_rng(seed)
@@ -77,7 +77,7 @@ def _error(pairs, truth) -> tuple[float, float, float] | str:
 
 
 def measure(rig_name: str, frames: int, metres: float, seed: int) -> Result:
-    from ..scenes import RIGS
+    from stitching.scenes import RIGS
 
     pairs, truth = drive_pairs(RIGS[rig_name], frames, metres, seed)
     return Result(rig_name, seed, frames, _error(pairs[:1], truth), _error(pairs, truth))
@@ -90,7 +90,7 @@ def _cell(r: tuple[float, float, float] | str) -> str:
 
 
 def main(args) -> int:
-    from ..scenes import RIGS
+    from stitching.scenes import RIGS
 
     cv2.setNumThreads(1)
     names = args.rig or [n for n in RIGS if "plain" in n]

@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .. import quality
-from ..align import align
-from ..commands import size_arg
-from ..errors import AlignmentError
-from ..images import fit_size
-from ..stitcher import DEFAULT_TEMPORAL_WEIGHT, STAGES, Stitcher
+from stitching import quality
+from stitching.align import align
+from stitching.commands import size_arg
+from stitching.errors import AlignmentError
+from stitching.images import fit_size
+from stitching.stitcher import DEFAULT_TEMPORAL_WEIGHT, STAGES, Stitcher
 
 #: The stitcher's acceptance bounds: ms per call, ratio to a full-canvas remap, jitter.
 BOUNDS = {"ms_640": 6.0, "ratio": 2.5, "ms_1280": 20.0, "jitter": 1.0, "jitter_ratio": 1 / 3}
@@ -88,7 +88,7 @@ class Row:
 
 def obstacle_frames(rig, n_frames: int, noise_sigma: float, seed: int):
     """The noisy moving-obstacle sequence of ``stitching.scenes`` as a list of (ff, df)."""
-    from ..scenes import moving_obstacle_sequence
+    from stitching.scenes import moving_obstacle_sequence
 
     return list(
         moving_obstacle_sequence(rig, n_frames=n_frames, noise_sigma=noise_sigma, seed=seed)
@@ -302,7 +302,7 @@ def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tup
 
 
 def main(args) -> int:
-    from ..scenes import RIGS, render_pair
+    from stitching.scenes import RIGS, render_pair
 
     cv2.setNumThreads(1)
     names = args.rig or [DEFAULT_RIG]
@@ -349,9 +349,9 @@ def offline(frames: int, rig_name: str, min_fps: float = 30.0) -> bool:
     import tempfile
     from pathlib import Path
 
-    from .. import commands
-    from ..scenes import RIGS, turning_sequence
-    from ..video import VideoWriter
+    from stitching import commands
+    from stitching.scenes import RIGS, turning_sequence
+    from stitching.video import VideoWriter
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)

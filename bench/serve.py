@@ -8,7 +8,7 @@ the CPU share of the service and of the browser, and a ``POST /api/realign`` dur
 (fps throughout, time until the new model is in use). ``--soak 600`` then keeps streaming for
 ten minutes and reports the service's memory (RSS) growth after a warm-up.
 
-Targets (issue 4): 30 fps sustained (see SUSTAINED_MEAN),
+Targets: 30 fps sustained (see SUSTAINED_MEAN),
 latency p95 <= 80 ms on loopback, >= 25 fps throughout a realignment with the new model in use
 within 3 s, RSS growth <= 20 MB over the soak.
 """
@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from server.clients import CHROMIUM, CHROMIUM_FLAGS
+from server.stats import percentiles
 from stitching.commands import size_arg
 
-from ..clients import CHROMIUM, CHROMIUM_FLAGS
-from ..stats import percentiles
 from .clips import make_clips
 from .service import ServiceUnderTest, cpu_seconds, process_tree, rss_mb
 

@@ -1,6 +1,7 @@
-"""``telestitch bench safety``: the timed figures of issue 15, each beside its bound; exit 1
-when one is missed. The tests (tests/server/test_hostile.py) check order and cause only,
-so that a slow machine does not fail them; this is where the times are held to account.
+"""``telestitch bench safety``: how fast the robot stops and what hostile clients cost, each
+figure beside its bound; exit 1 when one is missed. The tests (tests/server/test_hostile.py)
+check order and cause only, so that a slow machine does not fail them; this is where the
+times are held to account.
 
 Against a real ``telestitch serve`` on the demo, with a token, on 127.0.0.1:
 
@@ -32,7 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from ..clients import offer_without_candidates
+from server.clients import offer_without_candidates
+
 from .service import ServiceUnderTest, free_port, rss_mb
 
 TOKEN = "bench-safety-token"
@@ -40,7 +42,7 @@ DEADMAN_S = 0.3
 RUNS = 5
 OFFERS = 200
 BODY_BYTES = 64 * 1024 * 1024
-#: The bounds of issue 15 (ms, or MB for memory).
+#: The bounds (ms, or MB for memory).
 STOP_MS = 100.0
 FROZEN_MS = 600.0
 HEALTH_P95_MS = 100.0
@@ -52,7 +54,7 @@ RSS_GROWTH_MB = 20.0
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "safety",
-        help="how fast the robot stops, and what hostile clients cost (issue 15's figures)",
+        help="how fast the robot stops, and what hostile clients cost",
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--work", type=Path, help="directory for the service's state and log")
@@ -251,9 +253,9 @@ def rss_after_big_bodies(svc: SafetyService) -> tuple[float, float]:
 
 def watchdog_in_process() -> float:
     """ms from blocking the event loop (1 s) to the robot's zero speed."""
-    from .control.drivers import SimDriver
-    from .control.hub import ControlHub
-    from .settings import load_settings
+    from server.control.drivers import SimDriver
+    from server.control.hub import ControlHub
+    from server.settings import load_settings
 
     hub = ControlHub(load_settings(deadman_s=DEADMAN_S, token=TOKEN), SimDriver())
     zeroed: list[float] = []

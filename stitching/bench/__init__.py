@@ -1,1 +1,0 @@
-"""Benchmarks behind ``telestitch bench``: each prints a table of measured figures."""
