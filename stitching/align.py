@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from . import quality
+from .consensus import LensConsensus
 from .densify import FlowDensifier, PrewarpMatcher
 from .dlt import apply_homography, fit_homography, moving_dlt
 from .errors import AlignmentError
@@ -36,12 +37,15 @@ MAX_CANVAS_FACTOR = 3.0
 
 @dataclass
 class Aligner:
-    """The stages of the alignment, each swappable: features and matching, inlier selection,
-    the warp (global DLT + Moving DLT + integration), densification. ``refinements`` is the
-    number of densify-and-refit rounds after the first warp."""
+    """The stages of the alignment, each swappable: features and matching, inlier selection
+    (with a lens-model consensus for pairs whose true matches are too few for it), the warp
+    (global DLT + Moving DLT + integration), densification. ``refinements`` is the number of
+    densify-and-refit rounds after the first warp."""
 
     matcher: SiftMatcher = field(default_factory=SiftMatcher)
     inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
+    #: The fallback of ``inliers`` when it finds too few (None: refuse such pairs).
+    consensus: LensConsensus | None = field(default_factory=LensConsensus)
     warp: IntegratedWarp = field(default_factory=IntegratedWarp)
     densifier: FlowDensifier | None = field(default_factory=FlowDensifier)
     #: Default: a PrewarpMatcher on ``matcher``.
@@ -104,6 +108,23 @@ class Aligner:
             )
         return matches, selection
 
+    def _consistent(self, matches: Matches, df_size, ff_size):
+        """(inliers, their selection, None, None) by the multi-homography selection or, when
+        it finds too few, (inliers, their selection, the rotation-only prior they agree on,
+        the selection's refusal) by :class:`LensConsensus`."""
+        try:
+            matches, selection = self._select(matches)
+            return matches.subset(selection.mask), selection, None, None
+        except AlignmentError as refusal:
+            found = self.consensus and self.consensus.select(
+                matches.df, matches.ff, df_size, ff_size
+            )
+            if not found:
+                raise
+            prior, agree = found
+            selection = InlierSelection(agree, self.consensus.hypotheses, models=1)
+            return matches.subset(agree), selection, prior, refusal
+
     def align(
         self,
         ff: np.ndarray,
@@ -148,18 +169,35 @@ class Aligner:
         df_size = (df.shape[1], df.shape[0])
 
         features = [self.matcher.detect(f, fv) for f, _, fv, _ in views]
-        matches, selection = self._select(self._putative(features, views))
-        inl = matches.subset(selection.mask)
+        matches = self._putative(features, views)
+        inl, selection, seed_prior, refusal = self._consistent(matches, df_size, ff_size)
+        try:
+            return self._fitted_from(views, features, matches, inl, selection, seed_prior, started)
+        except AlignmentError as exc:
+            if refusal is None:
+                raise
+            # The selection's reason is the first one; the consensus only tried to rescue it.
+            raise AlignmentError(
+                f"{refusal} (a lens-model consensus of {len(inl)} matches was tried: {exc})"
+            ) from exc
+
+    def _fitted_from(self, views, features, matches, inl, selection, seed_prior, started):
+        """Stages 3-7 from the first inliers (and the prior they agree on, if any)."""
+        ff, df, ff_valid, df_valid = views[0]
+        ff_size = (ff.shape[1], ff.shape[0])
+        df_size = (df.shape[1], df.shape[0])
         Hg = fit_homography(inl.df, inl.ff)
-        ff_mesh, df_mesh = self.warp.build(inl.df, inl.ff, Hg, df_size, ff_size, df_valid)
+        ff_mesh, df_mesh = self.warp.build(
+            inl.df, inl.ff, Hg, df_size, ff_size, df_valid, seed_prior
+        )
         prior = None
         for _ in range(self.rematch_rounds):
             extra = _concat(
                 self.rematcher.matches(f, d, df_mesh, fv, dv, feat)
                 for feat, (f, d, fv, dv) in zip(features, views, strict=True)
             )
-            matches, selection = self._select(matches.concat(extra))
-            inl = matches.subset(selection.mask)
+            matches = matches.concat(extra)
+            inl, selection, _, _ = self._consistent(matches, df_size, ff_size)
             prior = self._prior(inl.df, inl.ff, df_size, ff_size)
             if prior is not None:
                 inl = inl.subset(~prior.outliers(inl.df, inl.ff))

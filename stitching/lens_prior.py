@@ -102,7 +102,7 @@ def _growth_limit(coef: np.ndarray, top: float) -> np.ndarray:
     return np.where(flat.any(axis=1), x[np.argmax(flat, axis=1)], top)
 
 
-def _df_rays(P: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def df_rays(P: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(K, N, 3) unit rays of (N, 2) DF pixels under K parameter sets, and (K, N) rho."""
     d = (points[None] - P[:, None, CX_D : CY_D + 1]) / P[:, None, F_D, None]
     rho = np.linalg.norm(d, axis=2)
@@ -114,7 +114,7 @@ def _df_rays(P: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def _project(params: np.ndarray, points: np.ndarray, family: str) -> np.ndarray:
     """(K, N_PARAMS) parameter sets, (N, 2) DF pixels -> (K, N, 2) FF pixels (NaN: no image)."""
     P = params
-    ray, rho = _df_rays(P, points)
+    ray, rho = df_rays(P, points)
     q = np.concatenate([P[:, PLANE_Q], np.ones((len(P), 1))], axis=1)
     M = _rodrigues(P[:, ROT]) + P[:, PLANE_T, None] * q[:, None, :]
     v = np.einsum("kij,knj->kni", M, ray)
@@ -233,23 +233,46 @@ def _objective(df_pts, ff_pts, family, start, df_size, ff_size, free=None) -> _O
     return _Objective(df_pts, ff_pts, family, mean, weight, free)
 
 
-def _rotation_only(df_pts, ff_pts, df_size, ff_size, iterations: int = 30) -> np.ndarray:
-    """The rotation-only start: an equidistant DF, a rotation and a division-model FF
-    (``ROTATION_ONLY`` parameters), fitted from centred principal points, a 190-degree
-    fisheye over the short side, a 100-degree FF without distortion, and the rotation by
-    orthogonal Procrustes of the two ray sets. Returns the parameters (family "division")."""
+def guessed_lenses(
+    df_size, ff_size, df_fov_deg: float = 190.0, ff_fov_deg: float = 100.0
+) -> np.ndarray:
+    """Parameters of two guessed lenses and no rotation: an equidistant DF whose
+    ``df_fov_deg`` field spans the short side, a distortion-free FF of ``ff_fov_deg``
+    horizontal field, both centred (family "division", k = 0)."""
     (dw, dh), (fw, fh) = df_size, ff_size
     p = np.zeros(N_PARAMS)
-    p[[F_D, CX_D, CY_D]] = min(dw, dh) / np.radians(190.0), dw / 2, dh / 2
-    p[[F_F, ASPECT, CX_F, CY_F]] = fw / 2 / np.tan(np.radians(50.0)), 1.0, fw / 2, fh / 2
-    a = _df_rays(p[None], df_pts)[0][0]
-    b = np.concatenate([(ff_pts - p[[CX_F, CY_F]]) / p[F_F], np.ones((len(ff_pts), 1))], axis=1)
-    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    p[[F_D, CX_D, CY_D]] = min(dw, dh) / np.radians(df_fov_deg), dw / 2, dh / 2
+    p[[F_F, ASPECT, CX_F, CY_F]] = fw / 2 / np.tan(np.radians(ff_fov_deg / 2)), 1.0, fw / 2, fh / 2
+    return p
+
+
+def ff_rays(params: np.ndarray, ff_pts: np.ndarray) -> np.ndarray:
+    """(N, 3) unit rays of (N, 2) FF pixels under ``params``'s pinhole (its distortion
+    ignored), in FF's camera frame."""
+    b = np.concatenate(
+        [(ff_pts - params[[CX_F, CY_F]]) / params[F_F], np.ones((len(ff_pts), 1))], axis=1
+    )
+    return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+
+def refined_rotation_only(df_pts, ff_pts, params, df_size, ff_size, iterations=30) -> np.ndarray:
+    """``params`` refined as the rotation-only model (``ROTATION_ONLY`` free, family
+    "division") on the correspondences (LM, Huber)."""
+    objective = _objective(df_pts, ff_pts, "division", params, df_size, ff_size, ROTATION_ONLY)
+    return objective.refine(params, iterations)[0]
+
+
+def _rotation_only(df_pts, ff_pts, df_size, ff_size, iterations: int = 30) -> np.ndarray:
+    """The rotation-only start: the :func:`guessed_lenses`, the rotation by orthogonal
+    Procrustes of the two ray sets, then :func:`refined_rotation_only`. Returns the
+    parameters (family "division")."""
+    p = guessed_lenses(df_size, ff_size)
+    a = df_rays(p[None], df_pts)[0][0]
+    b = ff_rays(p, ff_pts)
     left, _, right = np.linalg.svd(b.T @ a)
     R = left @ np.diag([1, 1, np.sign(np.linalg.det(left @ right))]) @ right
     p[ROT] = cv2.Rodrigues(R)[0].ravel()
-    objective = _objective(df_pts, ff_pts, "division", p, df_size, ff_size, ROTATION_ONLY)
-    return objective.refine(p, iterations)[0]
+    return refined_rotation_only(df_pts, ff_pts, p, df_size, ff_size, iterations)
 
 
 def _generic_start(rotation_only: np.ndarray, family: str) -> np.ndarray:

@@ -169,3 +169,33 @@ def test_untangled_opens_a_fold_and_keeps_the_kept_vertices():
     out = untangled(folded, keep)
     assert (cell_areas(out) > 0).all()
     np.testing.assert_array_equal(out[keep], folded[keep])
+
+
+@pytest.mark.parametrize("rig_name", ["room_flir_ortho_rot270", "room_brown_stereo_rot90"])
+def test_lens_consensus_finds_ten_true_matches_among_sixty(rig_name):
+    """Where SIFT finds ~10 true matches in a thin strip among ~60 (a wide fisheye's rim), the
+    multi-homography selection finds too few; the lens-model consensus keeps the true ones.
+    Truth correspondences of rigs whose lenses it does not assume (orthographic-like and
+    stereographic Kannala-Brandt DFs, Brown-Conrady FF), with parallax."""
+    from stitching.consensus import LensConsensus
+    from stitching.scenes import RIGS, render_pair
+
+    pair = render_pair(RIGS[rig_name])
+    rng = np.random.default_rng(7)
+    # A strip along FF's lower edge, a third of the width: as little spread as real matches.
+    ff_truth, df_truth = pair.truth_ff, pair.truth_df
+    x0 = rng.uniform(ff_truth[:, 0].min(), ff_truth[:, 0].max() - 200)
+    strip = (ff_truth[:, 1] > ff_truth[:, 1].max() - 60) & (np.abs(ff_truth[:, 0] - x0 - 100) < 100)
+    true = rng.choice(np.flatnonzero(strip), 10, replace=False)
+    ff = np.concatenate(
+        [ff_truth[true] + rng.normal(0, 0.7, (10, 2)), rng.uniform(0, [640, 480], (50, 2))]
+    )
+    df = np.concatenate([df_truth[true], rng.uniform(0, [640, 480], (50, 2))])
+    found = LensConsensus().select(df, ff, (640, 480), (640, 480))
+    assert found is not None
+    prior, inliers = found
+    assert inliers[:10].sum() >= 9 and inliers[10:].sum() <= 1
+    # The rotation-only prior is a pre-alignment: within the guided re-matching's radius
+    # (40 px) of the truth in the strip.
+    error = np.linalg.norm(prior.map(df_truth[strip]) - ff_truth[strip], axis=1)
+    assert np.nanpercentile(error, 90) < 40
