@@ -5,10 +5,10 @@ settings' bitrate and preset) in a thread of its own and publishes each
 :class:`EncodedFrame`: the codec's bitstream of the frame. :class:`ViewerTrack` is a viewer's
 track: it hands its sender that bitstream as an ``av.Packet``, which aiortc's sender packs
 into RTP as it is (as it does for a ``MediaPlayer(decode=False)``), with no encoder of its
-own. A viewer starts on a keyframe, and one that falls behind (its sender was not ready for
-the next frame) skips to the next keyframe by itself, asking for one; the others never wait
-for it. New viewers and their PLI / FIR ask the encoder for a keyframe, granted at most once
-per ``KEYFRAME_INTERVAL_S``.
+own. A viewer starts on a keyframe (asked for by its first ``recv``), and one that falls
+behind (its sender was not ready for the next frame) skips to the next keyframe by itself,
+asking for one; the others never wait for it. New viewers and their PLI / FIR ask the encoder
+for a keyframe, granted at most once per ``KEYFRAME_INTERVAL_S``.
 """
 
 from __future__ import annotations
@@ -33,8 +33,10 @@ log = logging.getLogger(__name__)
 
 VIDEO_CLOCK = 90_000
 TIME_BASE = fractions.Fraction(1, VIDEO_CLOCK)
-#: Keyframes asked for (new viewers, PLI, FIR) come at most this often.
-KEYFRAME_INTERVAL_S = 1.0
+#: Keyframes asked for (new viewers, PLI, FIR) come at most this often: about once a second,
+#: and short enough that a viewer who asks just after another's keyframe still gets its own
+#: within a second (the interval, a frame period and the encode).
+KEYFRAME_INTERVAL_S = 0.8
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,17 @@ BITSTREAMS: dict[str, tuple[Callable[[bytes], bytes], Callable[[bytes], bool]]] 
     "video/vp8": (vpx.vp8_depayload, _is_vp8_keyframe),
     "video/h264": (h264.h264_depayload, _is_h264_keyframe),
 }
+
+
+def own_video_frame(frame: OutputFrame) -> av.VideoFrame:
+    """A frame of its own for one codec's encoder, on the same pixels (no copy): aiortc's
+    encoders write ``pict_type`` into the frame they encode (I to force a keyframe; the H.264
+    one NONE otherwise), so two encoders sharing one ``av.VideoFrame`` in two threads could
+    take each other's keyframe or lose their own."""
+    try:
+        return av.VideoFrame.from_numpy_buffer(frame.i420, format="yuv420p")
+    except ValueError:  # a layout PyAV cannot wrap as it is (e.g. not contiguous): a copy
+        return av.VideoFrame.from_ndarray(frame.i420, format="yuv420p")
 
 
 class FrameClock:
@@ -135,9 +148,11 @@ class CodecStream:
         return len(self.tracks)
 
     def subscribe(self, track: ViewerTrack) -> None:
+        """A viewer's keyframe is asked for when its sender first wants a frame (its
+        connection is up), not here: one granted while it still connects would be lost to
+        it, and the one it then needs would wait for the once-a-second limit."""
         self.tracks.add(track)
         self._watched.set()
-        self.request_keyframe()
 
     def unsubscribe(self, track: ViewerTrack) -> None:
         self.tracks.discard(track)
@@ -173,7 +188,7 @@ class CodecStream:
             await self._watched.wait()
             frame = await self.next_frame(last_seq)
             last_seq = frame.seq
-            video = frame.video_frame
+            video = own_video_frame(frame)
             video.pts = self.clock.pts(frame)
             video.time_base = TIME_BASE
             if self.on_frame is not None:

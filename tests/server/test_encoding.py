@@ -125,3 +125,51 @@ def test_a_slow_viewer_skips_to_a_keyframe_alone_and_keyframes_are_rate_limited(
     # The start's keyframe and the one the slow viewer asked for, no more than one a second.
     keyframes = sum(_is_keyframe(p) for p in fast)
     assert 2 <= keyframes <= 1 + elapsed / KEYFRAME_INTERVAL_S
+
+
+H264 = RTCRtpCodecParameters(mimeType="video/H264", clockRate=90000, payloadType=102)
+
+
+def _is_h264_keyframe(packet: av.Packet) -> bool:
+    data = bytes(packet)
+    return any(part and part[0] & 0x1F == 5 for part in data.split(b"\x00\x00\x01")[1:])
+
+
+async def _two_codecs(frames: list[OutputFrame]) -> tuple[list[av.Packet], list[av.Packet]]:
+    """One VP8 and one H.264 stream on one hub, each with a viewer; the H.264 one is made to
+    force a keyframe on every frame, the VP8 one never asked for one after the start."""
+    hub = FrameHub()
+    clock = FrameClock()
+    h264 = CodecStream(H264, hub.next, clock)
+    h264.on_frame = lambda frame: h264.request_keyframe()
+    vp8 = CodecStream(VP8, hub.next, clock)
+    tracks = [ViewerTrack(), ViewerTrack()]
+    tracks[0].use(h264)
+    tracks[1].use(vp8)
+    for stream in (h264, vp8):
+        stream._last_keyframe = -1e9
+        stream.start()
+    got: list[list[av.Packet]] = [[], []]
+    tasks = [asyncio.ensure_future(_collect(t, g)) for t, g in zip(tracks, got, strict=True)]
+    await _publish(hub, frames)
+    await asyncio.sleep(0.3)
+    for task in tasks:
+        task.cancel()
+    for track in tracks:
+        track.stop()
+    for stream in (h264, vp8):
+        stream.close()
+    return got[0], got[1]
+
+
+def test_a_keyframe_forced_on_one_codec_is_not_the_others(image, monkeypatch):
+    """aiortc's encoders write ``pict_type`` into the frame they encode: were one
+    ``av.VideoFrame`` shared by both codecs' encoder threads, the H.264 encoder's forced
+    keyframes would make VP8 keyframes (or its NONE undo VP8's own)."""
+    monkeypatch.setattr("server.encoding.KEYFRAME_INTERVAL_S", 0.0)
+    h264, vp8 = asyncio.run(_two_codecs(_frames(image, 60)))
+    assert len(vp8) >= 30 and len(h264) >= 30
+    assert sum(_is_h264_keyframe(p) for p in h264) >= len(h264) - 1
+    # VP8: the keyframe its viewer started on, and nothing forced after it.
+    assert [i for i, p in enumerate(vp8) if _is_keyframe(p)] == [0]
+    assert _decodes(vp8) == len(vp8)
