@@ -10,6 +10,7 @@ import socket
 import sys
 
 from .settings import Settings, SettingsError, load_settings
+from .tls import uvicorn_options
 
 
 def settings_parser(
@@ -43,16 +44,17 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def urls(settings: Settings) -> list[str]:
-    """The addresses to open the page at."""
+    """The addresses to open the page at (https with ``tls_cert``)."""
     host, port = settings.host, settings.port
+    scheme = "https" if settings.tls_cert is not None else "http"
     if host in ("0.0.0.0", "::", ""):
         names = ["127.0.0.1"]
         with contextlib.suppress(OSError):
             names.append(socket.gethostname())
-        return [f"http://{n}:{port}/" for n in names]
+        return [f"{scheme}://{n}:{port}/" for n in names]
     if ":" in host:
         host = f"[{host}]"
-    return [f"http://{host}:{port}/"]
+    return [f"{scheme}://{host}:{port}/"]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +76,12 @@ def run(args: argparse.Namespace) -> int:
 
     app = create_app(settings)
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        access_log=False,
+        **uvicorn_options(settings.tls_cert, settings.tls_key),  # HTTPS and WSS
     )
     server = uvicorn.Server(config)
     cams = f"FF {settings.cameras['ff'].shown}, DF {settings.cameras['df'].shown}"

@@ -242,6 +242,45 @@ class Settings(BaseSettings):
         description="Only offer these local addresses as ICE host candidates (empty: all "
         "interfaces but loopback; 127.0.0.1 for a browser on the same machine)",
     )
+    # Remote operators (TURN), TLS and an SFU (issue 16)
+    ice_transport_policy: Literal["all", "relay"] = Field(
+        "all",
+        description="ICE candidates used, by the service and the pages alike: all, or relay "
+        "(only through the TURN server: nothing of either side's own addresses is tried)",
+    )
+    turn_urls: list[str] = Field(
+        [],
+        description="TURN servers whose credentials the service makes from turn_secret, "
+        'e.g. ["turn:turn.example.org:3478"]: used by the service and handed, with '
+        "fresh credentials, only to pages allowed to watch",
+    )
+    turn_secret: SecretStr | None = Field(
+        None,
+        description="The TURN server's shared secret (coturn: use-auth-secret, "
+        "static-auth-secret): credentials are made from it as the TURN REST API says",
+    )
+    turn_ttl_s: int = Field(
+        86400,
+        ge=60,
+        le=7 * 86400,
+        description="How long a TURN credential is valid (s); a page gets new ones each "
+        "time it connects",
+    )
+    tls_cert: Path | None = Field(
+        None, description="Certificate chain (PEM) to serve HTTPS and WSS with; needs tls_key"
+    )
+    tls_key: Path | None = Field(None, description="Private key (PEM) of tls_cert")
+    sfu_rtp: str | None = Field(
+        None,
+        description="HOST:PORT of an SFU's RTP input (a Janus streaming mountpoint's video "
+        "port): the FDF video is sent there once, for audiences larger than the uplink serves",
+    )
+    sfu_codec: Literal["VP8", "H264"] = Field(
+        "VP8", description="Codec of the stream sent to the SFU (as its mountpoint expects)"
+    )
+    sfu_payload_type: int = Field(
+        96, ge=96, le=127, description="RTP payload type of the SFU stream (the mountpoint's)"
+    )
 
     # Teleoperation
     driver: Literal["sim", "rosbridge"] = Field(
@@ -391,6 +430,33 @@ class Settings(BaseSettings):
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         return (init_settings, env_settings, _ConfigFileSource(settings_cls))
+
+    @field_validator("turn_urls")
+    @classmethod
+    def _check_turn_urls(cls, value: list[str]) -> list[str]:
+        for url in value:
+            if not url.startswith(("turn:", "turns:")):
+                raise ValueError(f"TURN URL {url!r} must start with turn: or turns:")
+        return value
+
+    @field_validator("sfu_rtp")
+    @classmethod
+    def _check_sfu(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        from .sfu import rtp_target
+
+        rtp_target(value)
+        return value.strip()
+
+    @model_validator(mode="after")
+    def _check_network(self) -> Settings:
+        from .tls import check_tls
+        from .turn import check_turn
+
+        check_turn(self)
+        check_tls(self.tls_cert, self.tls_key)
+        return self
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:

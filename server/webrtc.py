@@ -30,6 +30,7 @@ from typing import Any
 from aiortc import (
     RTCConfiguration,
     RTCIceServer,
+    RTCIceTransportPolicy,
     RTCPeerConnection,
     RTCRtpCodecParameters,
     RTCRtpSender,
@@ -37,7 +38,7 @@ from aiortc import (
 )
 from aiortc import sdp as aiortc_sdp
 
-from . import aiortc_shim
+from . import aiortc_shim, turn
 from .control.access import Refused
 from .encoding import CodecStream, FrameClock, ViewerTrack
 from .settings import Settings
@@ -175,11 +176,13 @@ class WebRTCServer:
                     log.exception("viewer watchdog")
 
     def _configuration(self) -> RTCConfiguration:
-        servers = [
-            RTCIceServer(urls=s.urls, username=s.username, credential=s.credential)
-            for s in self.settings.ice_servers
-        ]
-        return RTCConfiguration(iceServers=servers or None)
+        """A peer connection's ICE servers, with TURN credentials minted for it (they expire),
+        and the settings' ICE transport policy (relay: only through the TURN server)."""
+        servers = [RTCIceServer(**s) for s in turn.ice_servers(self.settings, turn.ROBOT)]
+        return RTCConfiguration(
+            iceServers=servers or None,
+            iceTransportPolicy=RTCIceTransportPolicy(self.settings.ice_transport_policy),
+        )
 
     def _codecs(self) -> list:
         available = RTCRtpSender.getCapabilities("video").codecs

@@ -11,6 +11,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from starlette.responses import Response
 
+from .. import turn
 from ..control.access import client_address
 from ..webrtc import OfferError
 from . import Svc, viewer
@@ -63,9 +64,18 @@ class Answer(BaseModel):
     viewer: str
 
 
-@router.get("/api/webrtc/config", summary="The ICE (STUN/TURN) servers the page should use")
-async def webrtc_config(svc: Svc) -> dict[str, Any]:
-    return {"iceServers": [s.model_dump(exclude_none=True) for s in svc.settings.ice_servers]}
+@router.get(
+    "/api/webrtc/config",
+    summary="The ICE (STUN/TURN) servers the page should use, and its ICE transport policy",
+)
+async def webrtc_config(svc: Svc, response: Response) -> dict[str, Any]:
+    """Only for pages allowed to watch (the router's ``viewer``): the TURN servers come with
+    credentials minted for this page (``server.turn``), which must not be cached."""
+    response.headers["Cache-Control"] = "no-store"
+    return {
+        "iceServers": turn.ice_servers(svc.settings, turn.PAGE),
+        "iceTransportPolicy": svc.settings.ice_transport_policy,
+    }
 
 
 @router.post(

@@ -26,6 +26,8 @@ export class VideoStream {
     this.frameTimes = []; // wall-clock ms of the last presented frames (for benchmarks)
     this.fps = 0;
     this.lastFrameAt = 0;
+    this.connectedAt = null;
+    this.firstFrameMs = null;
     this.attempt = 0;
     this._fpsWindow = [];
     this._frameListeners = new Set();
@@ -67,20 +69,31 @@ export class VideoStream {
     }
   }
 
-  async _iceServers() {
+  /** The RTCPeerConnection configuration the server hands out: its ICE servers (TURN ones
+   * with credentials minted for this connection, which expire: fetched on every connect) and
+   * the ICE transport policy ("relay": only through the TURN server, as the server does). */
+  async _rtcConfig() {
     try {
       const res = await apiFetch("/api/webrtc/config");
-      if (res.ok) return (await res.json()).iceServers || [];
+      if (res.ok) {
+        const config = await res.json();
+        return {
+          iceServers: config.iceServers || [],
+          iceTransportPolicy: config.iceTransportPolicy || "all",
+        };
+      }
     } catch (e) { /* server down: retried by the caller */ }
-    return [];
+    return { iceServers: [] };
   }
 
   async _connect() {
     this._close();
     this._setState("connecting");
     this.connectStarted = performance.now();
+    this.connectedAt = null;
+    this.firstFrameMs = null; // from "connected" to this connection's first frame shown
     try {
-      const pc = new RTCPeerConnection({ iceServers: await this._iceServers() });
+      const pc = new RTCPeerConnection(await this._rtcConfig());
       this.pc = pc;
       pc.addTransceiver("video", { direction: "recvonly" });
       pc.ontrack = (ev) => {
@@ -98,6 +111,7 @@ export class VideoStream {
         const s = pc.connectionState;
         if (s === "connected") {
           this.attempt = 0;
+          this.connectedAt = performance.now();
           this._setState("connected");
         } else if (s === "failed" || s === "closed") {
           this._retry(`connection ${s}`);
@@ -179,6 +193,7 @@ export class VideoStream {
     this.frameTimes.push(performance.timeOrigin + now);
     if (this.frameTimes.length > 40000) this.frameTimes.splice(0, 10000);
     this.lastFrameAt = now;
+    if (this.firstFrameMs === null && this.connectedAt) this.firstFrameMs = now - this.connectedAt;
     this._fpsWindow.push(now);
     for (const fn of this._frameListeners) {
       try { fn(now, metadata); } catch (e) { console.error(e); }
