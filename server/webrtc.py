@@ -42,6 +42,7 @@ from . import aiortc_shim, turn
 from .control.access import Refused
 from .encoding import CodecStream, FrameClock, ViewerTrack
 from .settings import Settings
+from .sfu import SfuPublisher, rtp_target, sfu_codec
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
@@ -147,6 +148,7 @@ class WebRTCServer:
         self.viewers: dict[str, Viewer] = {}
         self._offers: OrderedDict[str, tuple[float, float]] = OrderedDict()  # allowance, when
         self._watchdog: asyncio.Task | None = None
+        self.sfu: SfuPublisher | None = None
         aiortc_shim.check()
         aiortc_shim.offer_host_addresses(settings.ice_host_addresses)
         aiortc_shim.configure_encoders(settings.bitrate, settings.max_bitrate, settings.h264_preset)
@@ -156,6 +158,11 @@ class WebRTCServer:
 
     def start(self) -> None:
         self._watchdog = asyncio.get_running_loop().create_task(self._watch())
+        s = self.settings
+        if s.sfu_rtp is not None:  # one more viewer of the shared encoder: the SFU
+            stream = self._stream(sfu_codec(s.sfu_codec, s.sfu_payload_type))
+            self.sfu = SfuPublisher(stream, rtp_target(s.sfu_rtp), s.sfu_payload_type)
+            self.sfu.start()
 
     async def _watch(self) -> None:
         while True:
@@ -286,6 +293,8 @@ class WebRTCServer:
     async def close(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
+        if self.sfu is not None:
+            self.sfu.close()
         await asyncio.gather(*(self._drop(v) for v in list(self.viewers.values())))
         for stream in self.streams.values():
             stream.close()

@@ -139,3 +139,90 @@ def plays_and_drives(page: Any, server: Any, frames: int = 60) -> dict[str, Any]
         page.keyboard.up("ArrowUp")
     wait_for(lambda: server.status()["robot"]["speeds"]["linear"] == 0.0, 10, "the robot to stop")
     return {"fps": fps, "url": page.evaluate("window.telestitch.control.url")}
+
+
+JANUS_LIB = Path("/usr/lib/x86_64-linux-gnu/janus")
+
+
+def _all_but(folder: str, keep: str) -> str:
+    """The ``disable = "..."`` list of a janus.jcfg section: every module in ``folder`` but
+    ``keep`` (Janus loads every module it finds unless told not to)."""
+    names = sorted(p.name for p in (JANUS_LIB / folder).glob("*.so") if p.name != keep)
+    return ",".join(names)
+
+
+class Janus(Daemon):
+    """Janus on loopback with only the streaming plugin and the HTTP transport, from a
+    configuration folder of its own (``-F``), and one RTP mountpoint (id 1) for the FDF
+    video: what README's "Many viewers: Janus" section sets up, on free ports."""
+
+    def __init__(self, directory: Path, codec: str = "vp8", payload_type: int = 96) -> None:
+        require(JANUS, "janus")
+        directory.mkdir(parents=True, exist_ok=True)
+        self.http_port = free_port()
+        self.video_port = free_udp_port()
+        self.api = f"http://127.0.0.1:{self.http_port}/janus"
+        (directory / "janus.jcfg").write_text(
+            f"""general: {{
+  configs_folder = "{directory}"
+  plugins_folder = "{JANUS_LIB / "plugins"}"
+  transports_folder = "{JANUS_LIB / "transports"}"
+  events_folder = "{JANUS_LIB / "events"}"
+  loggers_folder = "{JANUS_LIB / "loggers"}"
+  debug_level = 4
+  session_timeout = 30
+}}
+media: {{
+}}
+nat: {{
+  ice_enforce_list = "127.0.0.1"
+}}
+plugins: {{
+  disable = "{_all_but("plugins", "libjanus_streaming.so")}"
+}}
+transports: {{
+  disable = "{_all_but("transports", "libjanus_http.so")}"
+}}
+loggers: {{
+  disable = "{_all_but("loggers", "")}"
+}}
+events: {{
+  broadcast = false
+  disable = "{_all_but("events", "")}"
+}}
+"""
+        )
+        (directory / "janus.transport.http.jcfg").write_text(
+            f"""general: {{
+  json = "plain"
+  base_path = "/janus"
+  http = true
+  port = {self.http_port}
+  ip = "127.0.0.1"
+  https = false
+}}
+admin: {{
+  admin_http = false
+}}
+"""
+        )
+        (directory / "janus.plugin.streaming.jcfg").write_text(
+            f"""general: {{
+}}
+fdf: {{
+  type = "rtp"
+  id = 1
+  description = "telestitch FDF video"
+  audio = false
+  video = true
+  videoport = {self.video_port}
+  videoiface = "127.0.0.1"
+  videopt = {payload_type}
+  videocodec = "{codec}"
+  playoutdelay_ext = true
+}}
+"""
+        )
+        argv = [JANUS, "-C", str(directory / "janus.jcfg"), "-F", str(directory), "-o"]
+        super().__init__(argv, directory / "janus.log", directory)
+        self.wait_port(self.http_port, "janus")

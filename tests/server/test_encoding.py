@@ -173,3 +173,101 @@ def test_a_keyframe_forced_on_one_codec_is_not_the_others(image, monkeypatch):
     # VP8: the keyframe its viewer started on, and nothing forced after it.
     assert [i for i, p in enumerate(vp8) if _is_keyframe(p)] == [0]
     assert _decodes(vp8) == len(vp8)
+
+
+async def _late_viewer(frames: list[OutputFrame]) -> tuple[float, av.Packet, list[av.Packet]]:
+    """A viewer joins just after the stream's keyframe for another one (the worst case of
+    the rate limit); the seconds until its first packet, that packet, the first viewer's."""
+    hub = FrameHub()
+    stream = CodecStream(VP8, hub.next, FrameClock())
+    first = ViewerTrack()
+    first.use(stream)
+    stream.start()
+    got: list[av.Packet] = []
+    collecting = asyncio.ensure_future(_collect(first, got))
+    publishing = asyncio.ensure_future(_publish(hub, frames))
+    while len(got) < 2:  # the first viewer's keyframe was just granted, and has gone by
+        await asyncio.sleep(0.001)
+    late = ViewerTrack()
+    late.use(stream)
+    t0 = time.monotonic()
+    packet = await late.recv()
+    waited = time.monotonic() - t0
+    await publishing
+    collecting.cancel()
+    for track in (first, late):
+        track.stop()
+    stream.close()
+    return waited, packet, got
+
+
+def test_a_late_viewer_gets_a_keyframe_within_a_second_and_the_other_misses_nothing(image):
+    waited, packet, first = asyncio.run(_late_viewer(_frames(image, 60)))
+    print(f"late viewer's first packet (a keyframe) after {waited * 1000:.0f} ms")
+    assert _is_keyframe(packet) and waited <= 1.0
+    # The first viewer got every frame, in order, through the other's keyframe.
+    assert _decodes(first) == len(first) >= 55
+
+
+RECONNECT = "window.telestitch.stream._connect()"
+FPS_BETWEEN = """([a, b]) => {
+  const t = window.telestitch.stream.frameTimes.filter((x) => x >= a && x < b);
+  let gap = 0;
+  for (let i = 1; i < t.length; i++) gap = Math.max(gap, t[i] - t[i - 1]);
+  return {fps: t.length > 1 ? (t.length - 1) / ((t.at(-1) - t[0]) / 1000) : 0, gap};
+}"""
+
+
+@pytest.mark.browser
+def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays_on(tmp_path):
+    """Two real Chromium pages on one encoder; one reconnects (a new peer connection, as
+    after a network change): its first frame is shown within a second of its connection,
+    and the other page's frame rate does not dip meanwhile."""
+    from playwright.sync_api import sync_playwright
+
+    from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
+
+    require(CHROMIUM, "chromium")
+    server = ServerProcess(tmp_path / "state", tmp_path / "server.log").start()
+    try:
+        server.wait_healthy()
+        wait_for(lambda: server.status()["model"], 120, "the demo's initial alignment", 0.5)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
+            )
+            try:
+                watching, reconnecting = (browser.new_page() for _ in range(2))
+                for page in (watching, reconnecting):
+                    page.goto(server.url + "/?view=1")
+                for page in (watching, reconnecting):
+                    wait_for(
+                        lambda page=page: page.evaluate("window.telestitch.stream.frames") > 30,
+                        60,
+                        "both pages playing",
+                    )
+                time.sleep(3.0)
+                now = "performance.timeOrigin + performance.now()"
+                t0 = watching.evaluate(now)
+                reconnecting.evaluate(RECONNECT)
+                first_ms = wait_for(
+                    lambda: reconnecting.evaluate("window.telestitch.stream.firstFrameMs"),
+                    20,
+                    "the reconnected page's first frame",
+                )
+                time.sleep(max(0.0, 3.0 - (watching.evaluate(now) - t0) / 1000))
+                t1 = watching.evaluate(now)
+                before = watching.evaluate(FPS_BETWEEN, [t0 - (t1 - t0), t0])
+                during = watching.evaluate(FPS_BETWEEN, [t0, t1])
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+        print(server.log_tail(10))
+    print(
+        f"reconnected page: first frame {first_ms:.0f} ms after connecting; the other page "
+        f"{before['fps']:.1f} fps before (longest gap {before['gap']:.0f} ms), "
+        f"{during['fps']:.1f} fps during (longest gap {during['gap']:.0f} ms)"
+    )
+    assert first_ms <= 1000
+    assert during["fps"] >= 0.9 * before["fps"], (before, during)

@@ -163,25 +163,7 @@ export class VideoStream {
   }
 
   _countFrames() {
-    const video = this.video;
-    if (!("requestVideoFrameCallback" in HTMLVideoElement.prototype)) {
-      // Fallback: count changes of the decoded frame count.
-      let last = 0;
-      const tick = () => {
-        const q = video.getVideoPlaybackQuality ? video.getVideoPlaybackQuality() : null;
-        const n = q ? q.totalVideoFrames : 0;
-        for (let i = last; i < n; i++) this._frame(performance.now(), {});
-        last = n;
-        if (!this._stopped) requestAnimationFrame(tick);
-      };
-      requestAnimationFrame(tick);
-      return;
-    }
-    const cb = (now, metadata) => {
-      this._frame(now, metadata);
-      if (!this._stopped) video.requestVideoFrameCallback(cb);
-    };
-    video.requestVideoFrameCallback(cb);
+    countFrames(this.video, (now, metadata) => this._frame(now, metadata), () => this._stopped);
   }
 
   _frame(now, metadata) {
@@ -201,7 +183,31 @@ export class VideoStream {
   }
 }
 
-function waitForIce(pc, timeoutMs) {
+/** Calls ``onFrame(now, metadata)`` for every frame ``video`` presents, until ``stopped()``:
+ * requestVideoFrameCallback, or where there is none the decoded-frame count's changes. */
+export function countFrames(video, onFrame, stopped = () => false) {
+  if (!("requestVideoFrameCallback" in HTMLVideoElement.prototype)) {
+    let last = 0;
+    const tick = () => {
+      const q = video.getVideoPlaybackQuality ? video.getVideoPlaybackQuality() : null;
+      const n = q ? q.totalVideoFrames : 0;
+      for (let i = last; i < n; i++) onFrame(performance.now(), {});
+      last = n;
+      if (!stopped()) requestAnimationFrame(tick);
+    };
+    requestAnimationFrame(tick);
+    return;
+  }
+  const cb = (now, metadata) => {
+    onFrame(now, metadata);
+    if (!stopped()) video.requestVideoFrameCallback(cb);
+  };
+  video.requestVideoFrameCallback(cb);
+}
+
+/** Resolves once ``pc`` has gathered its ICE candidates (or after ``timeoutMs``): the offer
+ * or answer then carries them, and one HTTP request is the whole signalling. */
+export function waitForIce(pc, timeoutMs) {
   if (pc.iceGatheringState === "complete") return Promise.resolve();
   return new Promise((resolve) => {
     const done = () => {
