@@ -189,7 +189,8 @@ class CodecStream:
             frame = await self.next_frame(last_seq)
             last_seq = frame.seq
             video = own_video_frame(frame)
-            video.pts = self.clock.pts(frame)
+            # Kept here: PyAV rebases the frame's pts to its codec's time base as it encodes.
+            pts = video.pts = self.clock.pts(frame)
             video.time_base = TIME_BASE
             if self.on_frame is not None:
                 self.on_frame(frame)
@@ -208,7 +209,7 @@ class CodecStream:
             if keyframe:
                 self._last_keyframe = time.monotonic()
             self._seq += 1
-            self.latest = EncodedFrame(self._seq, data, video.pts, keyframe, frame)
+            self.latest = EncodedFrame(self._seq, data, pts, keyframe, frame)
             event, self._published = self._published, asyncio.Event()
             event.set()
 

@@ -5,6 +5,7 @@ publishes them. Each viewer's packets must decode on their own, from its first o
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 
 import av
@@ -271,3 +272,16 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
     )
     assert first_ms <= 1000
     assert during["fps"] >= 0.9 * before["fps"], (before, during)
+
+
+def test_packets_are_stamped_on_the_capture_clock_at_90_khz(image):
+    """The RTP timestamps (every viewer's, the SFU's) advance as the cameras' clock did: a
+    frame captured 1/30 s after the previous one is 3000 ticks later. (PyAV rebases a frame's
+    pts to its codec's time base while it encodes: read after, they ran ~11x too fast.)"""
+    frames = _frames(image, 30)
+    for frame in frames:
+        frame.captured = 1_700_000_000.0 + frame.seq / 30.0
+    (packets,), _, _, _ = asyncio.run(_watch(frames, 1))
+    assert len(packets) >= 20
+    steps = {b.pts - a.pts for a, b in itertools.pairwise(packets)}
+    assert steps <= {2999, 3000, 3001}, sorted(steps)
