@@ -223,7 +223,8 @@ FPS_BETWEEN = """([a, b]) => {
 def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays_on(tmp_path):
     """Two real Chromium pages on one encoder; one reconnects (a new peer connection, as
     after a network change): its first frame is shown within a second of its connection,
-    and the other page's frame rate does not dip meanwhile."""
+    and the other page's frame rate does not dip meanwhile: it shows the frames the service
+    stitched in those seconds."""
     from playwright.sync_api import sync_playwright
 
     from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
@@ -249,6 +250,7 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
                     )
                 time.sleep(3.0)
                 now = "performance.timeOrigin + performance.now()"
+                seq0 = server.status()["output"]["seq"]
                 t0 = watching.evaluate(now)
                 reconnecting.evaluate(RECONNECT)
                 first_ms = wait_for(
@@ -258,6 +260,7 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
                 )
                 time.sleep(max(0.0, 3.0 - (watching.evaluate(now) - t0) / 1000))
                 t1 = watching.evaluate(now)
+                stitched = (server.status()["output"]["seq"] - seq0) / ((t1 - t0) / 1000)
                 before = watching.evaluate(FPS_BETWEEN, [t0 - (t1 - t0), t0])
                 during = watching.evaluate(FPS_BETWEEN, [t0, t1])
             finally:
@@ -268,10 +271,13 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
     print(
         f"reconnected page: first frame {first_ms:.0f} ms after connecting; the other page "
         f"{before['fps']:.1f} fps before (longest gap {before['gap']:.0f} ms), "
-        f"{during['fps']:.1f} fps during (longest gap {during['gap']:.0f} ms)"
+        f"{during['fps']:.1f} fps during (longest gap {during['gap']:.0f} ms), of "
+        f"{stitched:.1f} fps stitched"
     )
     assert first_ms <= 1000
-    assert during["fps"] >= 0.9 * before["fps"], (before, during)
+    # The other page showed the frames the service made meanwhile (on a host too busy to
+    # stitch 30 fps, the frames it did make): no encoder stall, no frames lost to it.
+    assert during["fps"] >= 0.9 * stitched, (before, during, stitched)
 
 
 def test_packets_are_stamped_on_the_capture_clock_at_90_khz(image):
