@@ -25,6 +25,14 @@ the adaptation.
   encoder.
 - ``aioice.ice.get_host_addresses(use_ipv4, use_ipv6)``: replaced to offer only the host
   addresses the settings name (e.g. loopback for tests and benchmarks).
+
+Used as they are, but checked as well, since a release without them would otherwise fail
+only later, at a viewer's connection or the SFU's first frame:
+
+- ``RTCConfiguration.iceTransportPolicy`` (``ice_transport_policy``: relay-only ICE; aioice's
+  ``TransportPolicy.RELAY`` underneath).
+- ``aiortc.codecs.get_encoder`` and its encoders' ``pack(packet)``: aiortc's RTP packetiser of
+  an encoded frame, and ``aiortc.rtp.RtpPacket``: the SFU stream (``server.sfu``).
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ from __future__ import annotations
 from importlib import metadata
 from typing import Any
 
-from aiortc import RTCRtpSender, rtp
+from aiortc import RTCConfiguration, RTCRtpSender, rtp
 from aiortc.codecs import h264, vpx
 from aiortc.rtcrtpparameters import RTCRtpHeaderExtensionParameters
 
@@ -88,6 +96,20 @@ def _targets() -> list[tuple[str, str, Any]]:
             "aioice.ice.get_host_addresses",
             callable(getattr(aioice.ice, "get_host_addresses", None)),
         ),
+        (
+            "aiortc",
+            "RTCConfiguration.iceTransportPolicy",
+            "iceTransportPolicy" in getattr(RTCConfiguration, "__dataclass_fields__", {}),
+        ),
+        *(
+            ("aiortc", f"aiortc.codecs.{name}.pack", callable(getattr(cls, "pack", None)))
+            for name, cls in (
+                ("vpx.Vp8Encoder", vpx.Vp8Encoder),
+                ("h264.H264Encoder", h264.H264Encoder),
+            )
+        ),
+        ("aiortc", "aiortc.codecs.get_encoder", callable(getattr(codecs, "get_encoder", None))),
+        ("aiortc", "aiortc.rtp.RtpPacket", callable(getattr(rtp.RtpPacket, "serialize", None))),
     ]
 
 
