@@ -211,6 +211,9 @@ def test_a_late_viewer_gets_a_keyframe_within_a_second_and_the_other_misses_noth
 
 
 RECONNECT = "window.telestitch.stream._connect()"
+#: The other page's frames are counted over this long from the reconnection: long enough
+#: that a busy host's noise averages out, short enough that a stall of half a second shows.
+WINDOW_S = 4.0
 FPS_BETWEEN = """([a, b]) => {
   const t = window.telestitch.stream.frameTimes.filter((x) => x >= a && x < b);
   let gap = 0;
@@ -248,7 +251,7 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
                         60,
                         "both pages playing",
                     )
-                time.sleep(3.0)
+                time.sleep(WINDOW_S)
                 now = "performance.timeOrigin + performance.now()"
                 seq0 = server.status()["output"]["seq"]
                 t0 = watching.evaluate(now)
@@ -258,7 +261,7 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
                     20,
                     "the reconnected page's first frame",
                 )
-                time.sleep(max(0.0, 3.0 - (watching.evaluate(now) - t0) / 1000))
+                time.sleep(max(0.0, WINDOW_S - (watching.evaluate(now) - t0) / 1000))
                 t1 = watching.evaluate(now)
                 stitched = (server.status()["output"]["seq"] - seq0) / ((t1 - t0) / 1000)
                 before = watching.evaluate(FPS_BETWEEN, [t0 - (t1 - t0), t0])
