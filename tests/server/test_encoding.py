@@ -223,6 +223,7 @@ FPS_BETWEEN = """([a, b]) => {
 
 
 @pytest.mark.browser
+@pytest.mark.slow
 def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays_on(tmp_path):
     """Two real Chromium pages on one encoder; one reconnects (a new peer connection, as
     after a network change): its first frame is shown within a second of its connection,

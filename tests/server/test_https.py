@@ -83,6 +83,7 @@ def test_a_certificate_needs_its_key_and_readable_files(tmp_path, pair, monkeypa
 
 
 @pytest.mark.browser
+@pytest.mark.slow
 def test_the_page_plays_and_drives_over_https_and_wss(tmp_path, pair):
     require(CHROMIUM, "chromium")
     from playwright.sync_api import sync_playwright

@@ -13,7 +13,7 @@ import pytest
 from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
 from .netpeers import Janus
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 SECONDS = 6.0
 WINDOW = """(since) => {

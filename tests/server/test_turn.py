@@ -101,6 +101,7 @@ SELECTED_PAIR = """async () => {
 
 
 @pytest.mark.browser
+@pytest.mark.slow
 def test_video_and_control_work_relay_only_through_coturn(tmp_path, coturn):
     require(CHROMIUM, "chromium")
     from playwright.sync_api import sync_playwright
