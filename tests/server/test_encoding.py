@@ -293,5 +293,7 @@ def test_packets_are_stamped_on_the_capture_clock_at_90_khz(image):
         frame.captured = 1_700_000_000.0 + frame.seq / 30.0
     (packets,), _, _, _ = asyncio.run(_watch(frames, 1))
     assert len(packets) >= 20
-    steps = {b.pts - a.pts for a, b in itertools.pairwise(packets)}
-    assert steps <= {2999, 3000, 3001}, sorted(steps)
+    # A whole number of frame periods (a busy encoder skips to the newest frame), to a tick.
+    steps = [b.pts - a.pts for a, b in itertools.pairwise(packets)]
+    assert all(s >= 2999 and abs(s - 3000 * round(s / 3000)) <= 1 for s in steps), steps
+    assert sorted(steps)[len(steps) // 2] in (2999, 3000, 3001), steps

@@ -61,8 +61,9 @@ def test_the_publisher_sends_one_decodable_rtp_stream(carpark):
     by_frame = [list(g) for _, g in itertools.groupby(packets, key=lambda p: p.timestamp)]
     assert len(by_frame) >= 40
     assert all(g[-1].marker and not any(p.marker for p in g[:-1]) for g in by_frame)
-    steps = {(b[0].timestamp - a[0].timestamp) % 2**32 for a, b in itertools.pairwise(by_frame)}
-    assert steps <= {2999, 3000, 3001}, sorted(steps)
+    # A whole number of frame periods (a busy encoder skips to the newest frame), to a tick.
+    steps = [(b[0].timestamp - a[0].timestamp) % 2**32 for a, b in itertools.pairwise(by_frame)]
+    assert all(s >= 2999 and abs(s - 3000 * round(s / 3000)) <= 1 for s in steps), steps
     decoder = av.CodecContext.create("vp8", "r")
     decoded = 0
     for group in by_frame:
