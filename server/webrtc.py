@@ -30,6 +30,7 @@ from typing import Any
 from aiortc import (
     RTCConfiguration,
     RTCIceServer,
+    RTCIceTransportPolicy,
     RTCPeerConnection,
     RTCRtpCodecParameters,
     RTCRtpSender,
@@ -37,10 +38,11 @@ from aiortc import (
 )
 from aiortc import sdp as aiortc_sdp
 
-from . import aiortc_shim
+from . import aiortc_shim, turn
 from .control.access import Refused
 from .encoding import CodecStream, FrameClock, ViewerTrack
 from .settings import Settings
+from .sfu import SfuPublisher, rtp_target, sfu_codec
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
@@ -146,6 +148,7 @@ class WebRTCServer:
         self.viewers: dict[str, Viewer] = {}
         self._offers: OrderedDict[str, tuple[float, float]] = OrderedDict()  # allowance, when
         self._watchdog: asyncio.Task | None = None
+        self.sfu: SfuPublisher | None = None
         aiortc_shim.check()
         aiortc_shim.offer_host_addresses(settings.ice_host_addresses)
         aiortc_shim.configure_encoders(settings.bitrate, settings.max_bitrate, settings.h264_preset)
@@ -155,6 +158,11 @@ class WebRTCServer:
 
     def start(self) -> None:
         self._watchdog = asyncio.get_running_loop().create_task(self._watch())
+        s = self.settings
+        if s.sfu_rtp is not None:  # one more viewer of the shared encoder: the SFU
+            stream = self._stream(sfu_codec(s.sfu_codec, s.sfu_payload_type))
+            self.sfu = SfuPublisher(stream, rtp_target(s.sfu_rtp), s.sfu_payload_type)
+            self.sfu.start()
 
     async def _watch(self) -> None:
         while True:
@@ -175,11 +183,13 @@ class WebRTCServer:
                     log.exception("viewer watchdog")
 
     def _configuration(self) -> RTCConfiguration:
-        servers = [
-            RTCIceServer(urls=s.urls, username=s.username, credential=s.credential)
-            for s in self.settings.ice_servers
-        ]
-        return RTCConfiguration(iceServers=servers or None)
+        """A peer connection's ICE servers, with TURN credentials minted for it (they expire),
+        and the settings' ICE transport policy (relay: only through the TURN server)."""
+        servers = [RTCIceServer(**s) for s in turn.ice_servers(self.settings, turn.ROBOT)]
+        return RTCConfiguration(
+            iceServers=servers or None,
+            iceTransportPolicy=RTCIceTransportPolicy(self.settings.ice_transport_policy),
+        )
 
     def _codecs(self) -> list:
         available = RTCRtpSender.getCapabilities("video").codecs
@@ -283,6 +293,8 @@ class WebRTCServer:
     async def close(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
+        if self.sfu is not None:
+            self.sfu.close()
         await asyncio.gather(*(self._drop(v) for v in list(self.viewers.values())))
         for stream in self.streams.values():
             stream.close()
