@@ -16,6 +16,7 @@ import urllib.request
 
 from .serve import settings_parser, urls
 from .settings import SettingsError, load_settings
+from .tls import local_client_context
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -36,7 +37,7 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    url = args.url
+    url, context = args.url, None
     if url is None:
         try:
             settings = load_settings(args.config, port=args.port)
@@ -44,10 +45,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"telestitch health: {exc}", file=sys.stderr)
             return 2
         url = urls(settings)[0]  # this machine's address of it, as `serve` prints it
+        context = local_client_context(settings.tls_cert)
     url = url.rstrip("/") + "/api/health"
     # The standard library's client: the image installs no HTTP client for the service.
     try:
-        with urllib.request.urlopen(url, timeout=args.timeout) as r:
+        with urllib.request.urlopen(url, timeout=args.timeout, context=context) as r:
             status, raw = r.status, r.read()
     except urllib.error.HTTPError as exc:  # 503: the body says why
         status, raw = exc.code, exc.read()

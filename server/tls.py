@@ -42,3 +42,15 @@ def uvicorn_options(cert: Path | None, key: Path | None) -> dict[str, Any]:
     if cert is None or key is None:
         return {}
     return {"ssl_certfile": str(cert.expanduser()), "ssl_keyfile": str(key.expanduser())}
+
+
+def local_client_context(cert: Path | None) -> ssl.SSLContext | None:
+    """The TLS context with which this machine's own checks (``telestitch health``) reach the
+    service: it trusts exactly the served certificate ``cert`` (self-signed or the leaf of a
+    chain), whatever names it holds, since the check dials 127.0.0.1. None without TLS."""
+    if cert is None:
+        return None
+    context = ssl.create_default_context(cafile=str(cert.expanduser()))
+    context.check_hostname = False
+    context.verify_flags |= ssl.VERIFY_X509_PARTIAL_CHAIN
+    return context

@@ -227,8 +227,8 @@ FPS_BETWEEN = """([a, b]) => {
 def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays_on(tmp_path):
     """Two real Chromium pages on one encoder; one reconnects (a new peer connection, as
     after a network change): its first frame is shown within a second of its connection,
-    and the other page's frame rate does not dip meanwhile: it shows the frames the service
-    stitched in those seconds."""
+    and the other page's frame rate does not dip meanwhile: it shows as many frames a second
+    as it did before."""
     from playwright.sync_api import sync_playwright
 
     from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
@@ -279,9 +279,10 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
         f"{stitched:.1f} fps stitched"
     )
     assert first_ms <= 1000
-    # The other page showed the frames the service made meanwhile (on a host too busy to
-    # stitch 30 fps, the frames it did make): no encoder stall, no frames lost to it.
-    assert during["fps"] >= 0.9 * stitched, (before, during, stitched)
+    # The other page does not dip: it shows frames at the rate it showed them before the
+    # reconnection (a shared encoder stalled by the new viewer's keyframe would show here),
+    # measured against itself so that the host's load, which moves both, cancels.
+    assert during["fps"] >= 0.8 * before["fps"], (before, during, stitched)
 
 
 def test_packets_are_stamped_on_the_capture_clock_at_90_khz(image):

@@ -9,6 +9,8 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import ssl
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -101,6 +103,17 @@ def test_the_page_plays_and_drives_over_https_and_wss(tmp_path, pair):
             httpx.get(f"http://127.0.0.1:{server.port}/api/health", timeout=5)
         served = ssl.get_server_certificate(("127.0.0.1", server.port))
         assert served.strip() == cert.read_text().strip()
+        # The container's health check (telestitch health, settings from the environment)
+        # reaches the service over its TLS, trusting the certificate it serves.
+        health = subprocess.run(
+            [sys.executable, "-m", "server.cli", "health", "--port", str(server.port)],
+            env=server.env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert health.returncode == 0, health.stdout + health.stderr
+        assert health.stdout.startswith("ok: https://")
         with sync_playwright() as pw:
             browser = pw.chromium.launch(
                 executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
