@@ -279,10 +279,12 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
         f"{stitched:.1f} fps stitched"
     )
     assert first_ms <= 1000
-    # The other page does not dip: it shows frames at the rate it showed them before the
-    # reconnection (a shared encoder stalled by the new viewer's keyframe would show here),
-    # measured against itself so that the host's load, which moves both, cancels.
-    assert during["fps"] >= 0.8 * before["fps"], (before, during, stitched)
+    # The other page does not dip: no stall (a shared encoder held up by the new viewer's
+    # keyframe would leave a gap of many frames), and it keeps most of its own earlier rate,
+    # measured against itself so that the host's load cancels. The new peer's handshake and
+    # decoder take their share of the two cores meanwhile.
+    assert during["gap"] <= 500, (before, during, stitched)
+    assert during["fps"] >= 0.7 * before["fps"], (before, during, stitched)
 
 
 def test_packets_are_stamped_on_the_capture_clock_at_90_khz(image):
