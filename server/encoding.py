@@ -27,6 +27,7 @@ from aiortc import MediaStreamTrack, RTCRtpCodecParameters, RTCRtpSender, rtcrtp
 from aiortc.codecs import h264, vpx
 
 from . import aiortc_shim
+from .stats import Timings
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
@@ -119,6 +120,7 @@ class CodecStream:
         self._last_keyframe = -KEYFRAME_INTERVAL_S
         self._seq = 0
         self._task: asyncio.Task | None = None
+        self.encode_ms = Timings()  # per frame, for GET /api/status
 
     @property
     def name(self) -> str:
@@ -156,7 +158,9 @@ class CodecStream:
         return self.latest
 
     def _encode(self, video: av.VideoFrame, force_keyframe: bool) -> bytes:
+        t0 = time.perf_counter()
         payloads, _ = self._encoder.encode(video, force_keyframe)
+        self.encode_ms.add((time.perf_counter() - t0) * 1000.0)
         return b"".join(self._depayload(p) for p in payloads)
 
     def _force_keyframe(self) -> bool:

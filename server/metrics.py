@@ -65,6 +65,25 @@ class _StatusCollector:
             1.0 if s["robot"]["link"]["connected"] else 0.0,
         )
         yield GaugeMetricFamily("telestitch_uptime_seconds", "Service uptime", s["uptime_s"])
+        yield _stages(s["stages"])
+
+
+def _stages(stages: dict) -> GaugeMetricFamily:
+    """The per-stage ms of the status: the camera's or codec's as ``part``, "" for the
+    stages that are one for both cameras."""
+    family = GaugeMetricFamily(
+        "telestitch_stage_milliseconds",
+        "Recent ms per frame of one stage (decode, resample, copy_in, stitch, output, "
+        "copy_out, encode): median (quantile 0.5) and 95th percentile",
+        labels=["stage", "part", "quantile"],
+    )
+    for stage, value in stages.items():
+        parts = {"": value} if "ms_p50" in value else value
+        for part, ms in parts.items():
+            for q, key in (("0.5", "ms_p50"), ("0.95", "ms_p95")):
+                if ms[key] is not None:
+                    family.add_metric([stage, part, q], ms[key])
+    return family
 
 
 class Metrics:

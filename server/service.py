@@ -147,6 +147,18 @@ class Service:
             problems.append(f"no frame for {age:.1f} s")
         return not problems, problems
 
+    def stages(self) -> dict[str, Any]:
+        """ms per frame of each stage from camera to encoder (median, 95th percentile): each
+        camera's decoding and resampling to the working size, the worker's stages and the
+        copies around it, each codec's encoder."""
+        cams = {n: f.stages() for n, f in self.feeds.items()}
+        return {
+            "decode": {n: c["decode"] for n, c in cams.items()},
+            "resample": {n: c["resample"] for n, c in cams.items()},
+            **self.worker.stages(),
+            "encode": {s.name: s.encode_ms.summary() for s in self.webrtc.streams.values()},
+        }
+
     def status(self) -> dict[str, Any]:
         w = self.worker.status()
         latest = self.hub.latest
@@ -168,6 +180,7 @@ class Service:
                 "worker_restarts": w["restarts"],
                 "last_error": w["last_error"],
             },
+            "stages": self.stages(),
             "output": {
                 "size": None if latest is None else list(latest.size),
                 "mode": None if latest is None else latest.mode,

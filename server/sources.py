@@ -11,7 +11,6 @@ published in :meth:`CameraFeed.status`.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import deque
@@ -25,13 +24,13 @@ import cv2
 import numpy as np
 
 from .camera_uri import CameraSpec
+from .decoding import StreamDecoder, working_size
+from .playback import PlaybackClock
 from .settings import Settings
+from .stats import Timings
 
 log = logging.getLogger(__name__)
 
-#: Frames larger than this many pixels are shrunk (keeping their aspect) by the reader thread,
-#: so that the stitching worker's shared memory has a fixed size.
-MAX_INPUT_PIXELS = 1920 * 1080
 #: A camera that has been down this long (or never came up) is reported as failed.
 FAILED_AFTER_S = 10.0
 
@@ -107,7 +106,9 @@ class RateMeter:
 class CameraFeed:
     """The newest frame of one camera and its state; written by its reader thread."""
 
-    def __init__(self, name: str, spec: CameraSpec, bus: FrameBus | None = None) -> None:
+    def __init__(
+        self, name: str, spec: CameraSpec, bus: FrameBus | None = None, process_width: int = 0
+    ) -> None:
         self.name = name
         self.spec = spec
         self.bus = bus
@@ -119,12 +120,23 @@ class CameraFeed:
         self.reconnects = 0
         self.meter = RateMeter()
         self.state_since = time.monotonic()
+        #: Frames are handed on at the working size (:func:`server.decoding.working_size`).
+        self.process_width = process_width
+        self.pushed_size: tuple[int, int] | None = None  # before the resize, if any
+        self.decoder: StreamDecoder | None = None  # a PyAV source's, while it reads
+        self.decode_ms = Timings()
+        self.resample_ms = Timings()
 
     def push(self, image: np.ndarray, captured: float) -> None:
-        if image.shape[0] * image.shape[1] > MAX_INPUT_PIXELS:
-            scale = math.sqrt(MAX_INPUT_PIXELS / (image.shape[0] * image.shape[1]))
-            size = (int(image.shape[1] * scale) & ~1, int(image.shape[0] * scale) & ~1)
+        """The camera's newest frame; ``image`` is resized to the working size unless it is
+        at it already (a PyAV source's are: its decoder resampled them)."""
+        h, w = image.shape[:2]
+        self.pushed_size = (w, h)
+        size = working_size((w, h), self.process_width)
+        if size != (w, h):
+            t0 = time.perf_counter()
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            self.resample_ms.add(1e3 * (time.perf_counter() - t0))
         with self._lock:
             self._seq += 1
             self._frame = Frame(image, captured, self._seq)
@@ -162,6 +174,7 @@ class CameraFeed:
 
     def status(self) -> dict[str, Any]:
         frame = self.latest()
+        decoder = self.decoder
         return {
             "uri": self.spec.shown,
             "kind": self.spec.kind,
@@ -170,9 +183,22 @@ class CameraFeed:
             "fps": round(self.meter.rate(), 2),
             "frames": self._seq,
             "reconnects": self.reconnects,
-            "size": None if frame is None else [frame.image.shape[1], frame.image.shape[0]],
+            "size": _size(self.pushed_size if decoder is None else decoder.camera_size),
+            # What the decoder made (MJPEG at 1/2**lowres) and what is handed on to stitch.
+            "codec": None if decoder is None else decoder.codec,
+            "lowres": 0 if decoder is None else decoder.lowres,
+            "decoded_size": None if decoder is None else _size(decoder.decoded_size),
+            "frame_size": None if frame is None else [frame.image.shape[1], frame.image.shape[0]],
             "age_s": None if frame is None else round(time.time() - frame.captured, 3),
         }
+
+    def stages(self) -> dict[str, dict[str, Any]]:
+        """ms per frame of decoding and of resampling to the working size."""
+        return {"decode": self.decode_ms.summary(), "resample": self.resample_ms.summary()}
+
+
+def _size(size: tuple[int, int] | None) -> list[int] | None:
+    return None if size is None else list(size)
 
 
 class SourceStopped(Exception):
@@ -290,37 +316,41 @@ class PyAVSource(Source):
         try:
             stream = container.streams.video[0]
             live = self.spec.kind != "file"
-            ctx = stream.codec_context
-            ctx.thread_type = "SLICE" if live else "AUTO"
+            decoder = StreamDecoder(
+                stream, self.settings.process_width, live, feed.decode_ms, feed.resample_ms
+            )
+            feed.decoder = decoder
             if live:
-                ctx.flags |= 1 << 19  # AV_CODEC_FLAG_LOW_DELAY
-                for frame in container.decode(stream):
-                    image = frame.to_ndarray(format="bgr24")
-                    feed.push(image, time.time())
+                for frame in decoder.frames(container):
+                    captured = time.time()
+                    feed.push(decoder.image(frame), captured)
                     yield
                     if self.stopping:
                         return
                 return
-            yield from self._play_file(container, stream, feed)
+            yield from self._play_file(container, decoder, feed)
         finally:
             container.close()
 
-    def _play_file(self, container: Any, stream: Any, feed: CameraFeed) -> Iterator[None]:
+    def _play_file(
+        self, container: Any, decoder: StreamDecoder, feed: CameraFeed
+    ) -> Iterator[None]:
         """A file in real time on the service's playback clock, looping without a gap: at its
         end it seeks back to the start and its clock runs on by the clip's length."""
+        stream = decoder.stream
         period = 1.0 / float(stream.average_rate or stream.guessed_rate or self.settings.fps)
         offset = self.clock.join(period)  # timeline seconds before this playback's first frame
         while not self.stopping:
             first: float | None = None
             last = 0.0
             count = 0
-            for frame in container.decode(stream):
+            for frame in decoder.frames(container):
                 t = frame.time if frame.time is not None else count * period
                 if first is None:
                     first = t
                 last = t - first
                 count += 1
-                image = frame.to_ndarray(format="bgr24")
+                image = decoder.image(frame)
                 now = time.monotonic()
                 due = self.clock.origin() + offset + last
                 if due > now:
@@ -338,47 +368,6 @@ class PyAVSource(Source):
                 raise RuntimeError(f"{self.spec.target}: no video frames")
             offset += last + period
             container.seek(0)
-
-
-class PlaybackClock:
-    """The one timeline that all file sources of a service play on, so that an FF and a DF
-    clip recorded together are shown together: their frames are pushed within a millisecond
-    of each other, not up to a frame period apart (which would pair frames taken at different
-    moments and add up to a period to the latency). A source too slow to keep up holds the
-    timeline back for every source instead of drifting apart from the others."""
-
-    #: A source this far behind the timeline (s) holds it back.
-    MAX_LAG_S = 0.5
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._origin: float | None = None
-        # One offset from the monotonic clock to the wall clock for the whole timeline, so
-        # that frames due at the same timeline second carry the same capture time.
-        self._wall_minus_monotonic = time.time() - time.monotonic()
-
-    def origin(self) -> float:
-        """The monotonic time of timeline second 0 (the first playback's start)."""
-        with self._lock:
-            if self._origin is None:
-                self._origin = time.monotonic()
-            return self._origin
-
-    def wall_time(self, monotonic: float) -> float:
-        """The wall-clock time (s, as ``time.time()``) of the monotonic time ``monotonic``."""
-        return monotonic + self._wall_minus_monotonic
-
-    def join(self, period: float) -> float:
-        """Timeline second at which a playback starting now shows its first frame: 0 for
-        the sources that open at start (they catch up), else the next tick of ``period``
-        (a file reopened later joins in step)."""
-        behind = time.monotonic() - self.origin()
-        return 0.0 if behind < self.MAX_LAG_S else math.ceil(behind / period) * period
-
-    def hold(self, seconds: float) -> None:
-        with self._lock:
-            if self._origin is not None:
-                self._origin += seconds
 
 
 PoseProvider = Callable[[], tuple[float, float, float]]
@@ -437,7 +426,9 @@ def make_sources(
 ) -> tuple[dict[str, CameraFeed], list[Source]]:
     """The two feeds ("ff", "df") and the reader threads (not started) that fill them."""
     specs = settings.cameras
-    feeds = {name: CameraFeed(name, spec, bus) for name, spec in specs.items()}
+    feeds = {
+        name: CameraFeed(name, spec, bus, settings.process_width) for name, spec in specs.items()
+    }
     sources: list[Source] = []
     demo: dict[str, dict[str, CameraFeed]] = {}
     clock = PlaybackClock()  # files play in step

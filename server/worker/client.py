@@ -23,7 +23,7 @@ import numpy as np
 from ..child import ChildFailed, ChildProcess, SharedBlock, reason
 from ..pairing import NAMES, Pair, Pairer, PairGate
 from ..sources import FrameBus, RateMeter
-from ..stats import percentiles
+from ..stats import Timings, percentiles
 from .process import worker_main
 from .protocol import (
     IN_CAPACITY,
@@ -77,6 +77,12 @@ class WorkerStats:
     #: cameras add it to the latency (the pair is as old as its older frame).
     skew_ms: deque = field(default_factory=lambda: deque(maxlen=300))
     meter: RateMeter = field(default_factory=RateMeter)
+    #: Per frame: the pair copied into shared memory, the worker's composition and output
+    #: (scaling, banner, I420), the FDF frame copied out of shared memory.
+    copy_in: Timings = field(default_factory=Timings)
+    stitch: Timings = field(default_factory=Timings)
+    output: Timings = field(default_factory=Timings)
+    copy_out: Timings = field(default_factory=Timings)
 
 
 @dataclass
@@ -200,6 +206,16 @@ class WorkerClient:
             if self._up:
                 self._send(Crash())
 
+    def stages(self) -> dict[str, dict[str, Any]]:
+        """ms per frame of each of the worker's stages and of the copies around it."""
+        s = self.stats
+        return {
+            "copy_in": s.copy_in.summary(),
+            "stitch": s.stitch.summary(),
+            "output": s.output.summary(),
+            "copy_out": s.copy_out.summary(),
+        }
+
     def status(self) -> dict[str, Any]:
         ms_p50, ms_p95 = percentiles(self.stats.ms, (0.5, 0.95), 2)
         skew_p50, skew_p95 = percentiles(self.stats.skew_ms, (0.5, 0.95), 1)
@@ -279,6 +295,7 @@ class WorkerClient:
 
     # -- the feeder loop
     def _submit(self, feed: _Feed, pair: Pair) -> None:
+        t0 = time.perf_counter()
         shapes = []
         for cam, n in enumerate(NAMES):
             frame = getattr(pair, n)
@@ -288,6 +305,7 @@ class WorkerClient:
             view = self.layout.camera(self._in_shm.buf, feed.slot, cam, frame.image.shape)
             np.copyto(view, frame.image)
             shapes.append(frame.image.shape)
+        self.stats.copy_in.add((time.perf_counter() - t0) * 1000.0)
         notice = "\n".join(line for line in (pair.notice, self.notice()) if line) or None
         if pair.complete:
             self.stats.skew_ms.append(abs(pair.ff.captured - pair.df.captured) * 1000.0)
@@ -301,6 +319,7 @@ class WorkerClient:
         feed.slot ^= 1
 
     def _publish(self, done: Stitched) -> None:
+        t0 = time.perf_counter()
         i420 = self.layout.output(self._out_shm.buf, done.slot, done.size).copy()
         frame = OutputFrame(
             i420=i420,
@@ -316,6 +335,9 @@ class WorkerClient:
             import av
 
             frame.video_frame = av.VideoFrame.from_ndarray(i420, format="yuv420p")
+        self.stats.copy_out.add((time.perf_counter() - t0) * 1000.0)
+        self.stats.stitch.add(done.stitch_ms)
+        self.stats.output.add(done.ms - done.stitch_ms)
         self.stats.frames += 1
         self.stats.mode = done.mode
         self.stats.ms.append(done.ms)

@@ -172,6 +172,7 @@ class _Worker:
         t0 = time.perf_counter()
         lay = self.layout
         frame, mode, notice = self._compose(self._images(job), job.notice)
+        stitch_ms = (time.perf_counter() - t0) * 1000.0
         m = self.model
         size = fit_size((frame.shape[1], frame.shape[0]), lay.output_max)
         if m is not None and mode != "preview":
@@ -189,7 +190,7 @@ class _Worker:
             latency.stamp_i420(out, size, job.captured * 1000.0)
         ms = (time.perf_counter() - t0) * 1000.0
         model_id = None if m is None else m.ref.id
-        return Stitched(job.seq, job.slot, size, ms, mode, model_id, job.captured)
+        return Stitched(job.seq, job.slot, size, ms, stitch_ms, mode, model_id, job.captured)
 
     def handle(self, message: Job | Load | Crash) -> Stitched | StitchFailed | None:
         if isinstance(message, Load):

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import child
+from ..decoding import MAX_INPUT_PIXELS
 from ..pairing import NAMES
-from ..sources import MAX_INPUT_PIXELS
 
 IN_CAPACITY = MAX_INPUT_PIXELS * 3  # bytes per camera per input slot
 
@@ -94,7 +94,8 @@ class Stitched:
     seq: int
     slot: int
     size: tuple[int, int]
-    ms: float
+    ms: float  # in all
+    stitch_ms: float  # of which the composition (stitch, warp, preview); the rest is output
     mode: str
     model_id: str | None
     captured: float | None

@@ -1,0 +1,135 @@
+"""A camera's video stream decoded no larger than the stitching needs: the frames leave the
+reader thread as BGR at the working size (``process_width`` wide), the size the model is
+aligned and the frames stitched at, so that no pixel beyond it is converted, copied through
+shared memory or resampled again.
+
+- MJPEG (what webcams send at 1080p) is decoded at 1/2, 1/4 or 1/8 of its size (FFmpeg's
+  ``lowres``: the IDCT drops the high frequencies) whenever that is still at least the
+  working size;
+- other codecs decode at their size with FFmpeg's decoder threads;
+- then one swscale pass converts to BGR and resamples to the working size together.
+
+The time of each stage (decoding, resampling) is kept for ``/api/status``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from .stats import Timings
+
+#: Frames larger than this many pixels are shrunk (keeping their aspect) before they are
+#: handed on, so that the stitching worker's shared memory has a fixed size.
+MAX_INPUT_PIXELS = 1920 * 1080
+#: The largest ``lowres`` FFmpeg's MJPEG decoder takes (1/8).
+MJPEG_MAX_LOWRES = 3
+#: swscale's filter when it shrinks: an average over the source pixels, as ``cv2.INTER_AREA``
+#: (no aliasing at 1/3 and below, where bilinear reads only some of them).
+INTERPOLATION = "AREA"
+AV_CODEC_FLAG_LOW_DELAY = 1 << 19
+
+
+def working_size(size: tuple[int, int], width: int) -> tuple[int, int]:
+    """(w, h) a camera's ``size`` frames are aligned and stitched at: ``width`` wide keeping
+    the aspect (even height; ``width`` 0 keeps the size), at most :data:`MAX_INPUT_PIXELS`."""
+    w, h = size
+    if width and width != w:
+        w, h = width, max(2, int(round(h * width / w / 2)) * 2)
+    if w * h > MAX_INPUT_PIXELS:
+        scale = math.sqrt(MAX_INPUT_PIXELS / (w * h))
+        w, h = int(w * scale) & ~1, int(h * scale) & ~1
+    return w, h
+
+
+def lowres_for(codec: str, size: tuple[int, int], target: tuple[int, int]) -> int:
+    """The largest ``lowres`` (0: full size, k: 1/2**k) at which ``codec`` decodes a frame of
+    ``size`` still at least ``target`` in both sides; 0 for codecs without it."""
+    if codec != "mjpeg":
+        return 0
+    (w, h), (tw, th) = size, target
+    k = 0
+    while k < MJPEG_MAX_LOWRES and -(-w >> (k + 1)) >= tw and -(-h >> (k + 1)) >= th:
+        k += 1
+    return k
+
+
+class StreamDecoder:
+    """One PyAV video stream's frames as BGR arrays at the working size.
+
+    Set up before the stream's decoder opens (it opens on the first packet): ``lowres`` for
+    MJPEG where the working size allows it, else decoder threads (slice threads for live
+    cameras: frame threads would hold back a frame per thread)."""
+
+    def __init__(
+        self,
+        stream: Any,
+        process_width: int,
+        live: bool,
+        decode_ms: Timings | None = None,
+        resample_ms: Timings | None = None,
+    ) -> None:
+        from av.video.reformatter import VideoReformatter
+
+        self.stream = stream
+        self.process_width = process_width
+        ctx = stream.codec_context
+        self.codec = ctx.name
+        # The size the demuxer read from the stream's headers; else from its first frame.
+        self.camera_size: tuple[int, int] | None = None
+        self.size: tuple[int, int] = (0, 0)
+        self.lowres = 0
+        if ctx.width and ctx.height:
+            self.camera_size = (ctx.width, ctx.height)
+            self.size = working_size(self.camera_size, process_width)
+            self.lowres = lowres_for(self.codec, self.camera_size, self.size)
+        if self.lowres:
+            ctx.options = {**ctx.options, "lowres": str(self.lowres)}
+        ctx.thread_type = "SLICE" if live else "AUTO"
+        if live:
+            ctx.flags |= AV_CODEC_FLAG_LOW_DELAY
+        self.decoded_size: tuple[int, int] | None = None
+        self._reformatter = VideoReformatter()  # keeps its swscale context from frame to frame
+        self.decode_ms = decode_ms or Timings()
+        self.resample_ms = resample_ms or Timings()
+
+    def frames(self, container: Any) -> Iterator[Any]:
+        """The stream's decoded frames, each decode timed apart from waiting for its packet
+        (for a live camera, most of the time between two frames)."""
+        spent = 0.0
+        for packet in container.demux(self.stream):
+            t0 = time.perf_counter()
+            frames = packet.decode()
+            spent += time.perf_counter() - t0
+            if not frames:
+                continue  # a threaded decoder's first packets, or the end's flush
+            self.decode_ms.add(1e3 * spent / len(frames))
+            spent = 0.0
+            yield from frames
+
+    def image(self, frame: Any) -> np.ndarray:
+        """``frame`` as BGR (H, W, 3) uint8 at the working size: one swscale pass."""
+        t0 = time.perf_counter()
+        if (frame.width, frame.height) != self.decoded_size:
+            self._sized(frame.width, frame.height)
+        w, h = self.size
+        out = self._reformatter.reformat(
+            frame, w, h, "bgr24", interpolation=INTERPOLATION
+        ).to_ndarray()
+        self.resample_ms.add(1e3 * (time.perf_counter() - t0))
+        return out
+
+    def _sized(self, w: int, h: int) -> None:
+        """The first frame, or a stream whose frame size changed (an RTSP camera set to
+        another resolution): the camera's size from the decoded one, and the working size."""
+        expected = None
+        if self.camera_size is not None:
+            expected = tuple(-(-side >> self.lowres) for side in self.camera_size)
+        if expected != (w, h):
+            self.camera_size = (w << self.lowres, h << self.lowres)
+            self.size = working_size(self.camera_size, self.process_width)
+        self.decoded_size = (w, h)
