@@ -3,9 +3,8 @@ on the first good frame pair; realignment jobs that run beside the stream (the o
 until the new one is built and checked by the worker; a failed one keeps the old model and says
 why; a good one is saved).
 
-``stitching.align`` runs in a process of its own, never on the event loop, at the stream's own
-priority: niced to 5 it took 2.5-4.5 s beside a 1280x720 stream on two cores and the stream
-fell to 23-29 fps for longer; unniced 1.9-2.1 s, the stream at 27-29 fps (``bench serve``).
+``stitching.align`` runs in the alignment process (:mod:`server.aligner`), behind the stream,
+on the frames the cameras hand on: already at the working size.
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ import contextlib
 import json
 import logging
 import shutil
-import threading
 import time
 import uuid
 from collections import OrderedDict
@@ -23,10 +21,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-
+from .aligner import AlignProcess, FramePair, nice_of, read_model_info
 from .atomic import replace_atomically
-from .child import Channel, ChildFailed, ChildProcess, reason, serve
 from .pairing import Pairer, describe_down
 from .worker import WorkerClient
 from .worker.protocol import ModelReport
@@ -44,130 +40,6 @@ MAX_REALIGN_FRAMES = 20
 MAX_REALIGN_SECONDS = 30.0
 
 JobState = Literal["queued", "running", "checking", "done", "failed"]
-
-
-def process_size(size: tuple[int, int], width: int) -> tuple[int, int]:
-    """(w, h) scaled to ``width`` (keeping the aspect, even height); ``width`` 0 keeps it."""
-    w, h = size
-    if not width or width == w:
-        return w, h
-    return width, max(2, int(round(h * width / w / 2)) * 2)
-
-
-FramePair = tuple[np.ndarray, np.ndarray]
-
-
-@dataclass(frozen=True)
-class AlignRequest:
-    """service -> alignment process: align these pairs at ``width``, save the model to
-    ``path``."""
-
-    pairs: list[FramePair]
-    width: int
-    path: str
-
-
-@dataclass(frozen=True)
-class AlignResult:
-    """alignment process -> service: :func:`align_and_save`'s description of the model, or
-    ``{"error": ...}``."""
-
-    result: dict[str, Any]
-
-
-class AlignProcess:
-    """``stitching.align`` in a process of its own (daemonic: it ends with the service),
-    started ahead of the first job so that a realignment does not wait for Python to start
-    and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
-    thread."""
-
-    def __init__(self) -> None:
-        self._child = ChildProcess(_align_main, "telestitch-align")
-        self._lock = threading.Lock()
-
-    def _ensure(self) -> None:
-        if not self._child.alive:
-            self._child.start()
-
-    def warm(self) -> None:
-        with self._lock:
-            try:
-                self._ensure()
-            except ChildFailed as exc:  # the first job tries again
-                log.warning("the alignment process did not start: %s", exc)
-
-    def run(self, pairs: list[FramePair], width: int, path: str) -> dict[str, Any]:
-        with self._lock:
-            try:
-                self._ensure()
-                return self._child.call(AlignRequest(pairs, width, path)).result
-            except ChildFailed as exc:
-                return {"error": f"the alignment process died: {exc}"}
-
-    def close(self) -> None:
-        self._child.stop()
-
-
-def _align_main(channel: Channel) -> None:
-    import stitching  # noqa: F401 - imported ahead of the first job
-
-    def align(request: AlignRequest) -> AlignResult:
-        try:
-            return AlignResult(align_and_save(request.pairs, request.width, request.path))
-        except Exception as exc:  # a bug, not an AlignmentError: report it all the same
-            return AlignResult({"error": reason(exc)})
-
-    channel.ready()
-    serve(channel, align)
-
-
-def align_and_save(pairs: list[FramePair], width: int, path: str) -> dict[str, Any]:
-    """In the alignment process: resize every (FF, DF) pair to the processing size, align
-    (the first pair with the others as ``more_pairs``), save; the stats (or
-    ``{"error": AlignmentError text}``)."""
-    import cv2
-
-    import stitching
-
-    def working(image: np.ndarray) -> np.ndarray:
-        size = process_size((image.shape[1], image.shape[0]), width)
-        if size == (image.shape[1], image.shape[0]):
-            return image
-        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-
-    (ff, df), *more = [(working(f), working(d)) for f, d in pairs]
-    try:
-        model = stitching.align(ff, df, more_pairs=more)
-    except stitching.AlignmentError as exc:
-        return {"error": str(exc)}
-    model.save(path)
-    result = describe_model(model)
-    result["stats"]["pairs"] = len(pairs)
-    return result
-
-
-def read_model_info(path: str) -> dict[str, Any]:
-    """Load a saved model (checks it is one) and describe it."""
-    import stitching
-
-    return describe_model(stitching.AlignmentModel.load(path))
-
-
-def describe_model(model: Any) -> dict[str, Any]:
-    """What status tells of a model: its stats (the held-out error as its RMS, p90 and
-    count: the per-cell map is for ``align --report``), canvas and image sizes."""
-    stats = dict(model.stats)
-    if isinstance(stats.get("holdout_px"), dict):
-        stats["holdout_px"] = {k: v for k, v in stats["holdout_px"].items() if k != "map"}
-    return {
-        "stats": _jsonable(stats),
-        "canvas_size": list(model.canvas_size),
-        "image_size": {n: list(model.image_size(n)) for n in ("ff", "df")},
-    }
-
-
-def _jsonable(value: Any) -> Any:
-    return json.loads(json.dumps(value, default=lambda o: getattr(o, "tolist", str)(o)))
 
 
 @dataclass
@@ -198,16 +70,20 @@ class AlignmentBusy(RuntimeError):
 
 class AlignmentManager:
     def __init__(
-        self, state_dir: Path, pairer: Pairer, worker: WorkerClient, process_width: int
+        self,
+        state_dir: Path,
+        pairer: Pairer,
+        worker: WorkerClient,
+        nice: int = 0,
+        threads: int | None = None,
     ) -> None:
         self.state_dir = state_dir
         self.pairer = pairer
         self.worker = worker
-        self.process_width = process_width
         self.jobs: OrderedDict[str, RealignJob] = OrderedDict()
         self.current: dict[str, Any] | None = None
         self.notice: str | None = None
-        self._aligner = AlignProcess()
+        self._aligner = AlignProcess(nice, threads)
         self._active: RealignJob | None = None
         self._tasks: set[asyncio.Task] = set()
 
@@ -369,9 +245,7 @@ class AlignmentManager:
         if pairs is None:
             return
         candidate = self.state_dir / "candidates" / f"{job.id}.npz"
-        result = await asyncio.to_thread(
-            self._aligner.run, pairs, self.process_width, str(candidate)
-        )
+        result = await asyncio.to_thread(self._aligner.run, pairs, str(candidate))
         if "error" in result:
             return self._fail(job, result["error"])
         job.stats = result["stats"]
@@ -426,8 +300,14 @@ class AlignmentManager:
         await asyncio.to_thread(self._aligner.close)
 
     def status(self) -> dict[str, Any]:
+        pid = self._aligner.pid
         return {
             "model": self.current,
             "notice": self.notice,
             "job": None if self._active is None else self._active.as_dict(),
+            "process": {
+                "pid": pid,
+                "nice": nice_of(pid),
+                "threads": self._aligner.threads,
+            },
         }

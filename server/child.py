@@ -17,7 +17,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 
 #: How long a child has to finish after :class:`Stop` before it is killed.
 STOP_TIMEOUT_S = 2.0
+#: Held while a child is spawned: a child inherits the environment of that moment, and one
+#: child's variables (:class:`ChildProcess` ``env``) must not leak into another's.
+_SPAWN_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -99,21 +102,51 @@ def serve(channel: Channel, handle: Callable[[Any], Any]) -> None:
             channel.send(answer)
 
 
-def _entry(main: Callable[..., None], conn: Connection, log_level: int, args: tuple) -> None:
+def _entry(
+    main: Callable[..., None], conn: Connection, log_level: int, nice: int, args: tuple
+) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
+    if nice:
+        os.nice(nice)
     name = mp.current_process().name
     logging.basicConfig(level=log_level, format=f"{name} %(levelname)s %(message)s")
     with contextlib.suppress(KeyboardInterrupt):
         main(Channel(conn), *args)
 
 
+@contextlib.contextmanager
+def _environment(env: dict[str, str]) -> Iterator[None]:
+    """``env`` in this process's environment while a child is spawned (it is read at the
+    child's start, before any import: OpenBLAS sizes its thread pool as numpy loads it)."""
+    with _SPAWN_LOCK:
+        saved = {key: os.environ.get(key) for key in env}
+        os.environ.update(env)
+        try:
+            yield
+        finally:
+            for key, value in saved.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
+
+
 class ChildProcess:
     """One child running ``main`` (a module-level function: it is pickled to the child).
-    ``start`` blocks until the child is ready: call it from a thread, not the event loop."""
+    ``start`` blocks until the child is ready: call it from a thread, not the event loop.
+    ``nice`` lowers the child's priority by that much; ``env`` adds to its environment."""
 
-    def __init__(self, main: Callable[..., None], name: str) -> None:
+    def __init__(
+        self,
+        main: Callable[..., None],
+        name: str,
+        nice: int = 0,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.main = main
         self.name = name
+        self.nice = nice
+        self.env = dict(env or {})
         self._ctx = mp.get_context("spawn")
         self._proc: mp.process.BaseProcess | None = None
         self._channel: Channel | None = None
@@ -139,13 +172,15 @@ class ChildProcess:
         says it cannot serve, dies, takes over ``timeout`` or ``cancelled()`` turns true."""
         self.stop()
         parent, child = self._ctx.Pipe(duplex=True)
+        level = logging.getLogger().getEffectiveLevel()
         proc = self._ctx.Process(
             target=_entry,
-            args=(self.main, child, logging.getLogger().getEffectiveLevel(), args),
+            args=(self.main, child, level, self.nice, args),
             name=self.name,
             daemon=True,
         )
-        proc.start()
+        with _environment(self.env):
+            proc.start()
         child.close()
         self._proc, self._channel = proc, Channel(parent)
         try:

@@ -59,7 +59,11 @@ class Service:
             pair_window_s=1.2 / settings.fps,
         )
         self.alignment = AlignmentManager(
-            settings.state_dir, self.pairer, self.worker, settings.process_width
+            settings.state_dir,
+            self.pairer,
+            self.worker,
+            nice=settings.align_nice,
+            threads=settings.align_threads,
         )
         self.webrtc = WebRTCServer(settings, self.hub, on_frame=self._sent)
         self.pipeline_ms: deque[float] = deque(maxlen=600)
@@ -194,7 +198,7 @@ class Service:
             "robot": self.teleop.hub.robot_status(),
             "control": {**self.teleop.hub.status(), "ground_error": self.teleop.ground_error},
             "model": a["model"],
-            "alignment": {"notice": a["notice"], "job": a["job"]},
+            "alignment": {"notice": a["notice"], "job": a["job"], "process": a["process"]},
             "latency": {
                 "probe": self.settings.latency_probe,
                 "pipeline_ms_p50": pipeline_p50,

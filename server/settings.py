@@ -111,8 +111,23 @@ class Settings(BaseSettings):
         640,
         ge=0,
         le=1920,
-        description="Width the frames are aligned and stitched at (height keeps the aspect); "
-        "0 keeps the camera size",
+        description="Width the frames are decoded to, aligned and stitched at (height keeps "
+        "the aspect; MJPEG cameras are decoded at 1/2 to 1/8 of their size where that is still "
+        "as wide); 0 keeps the camera size",
+    )
+    align_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="How much lower the alignment process's CPU priority is than the "
+        "stream's (nice): a realignment takes what the stream leaves",
+    )
+    align_threads: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="Threads of the alignment process (OpenCV, OpenBLAS): 1 leaves the other "
+        "cores to the stream",
     )
     output_max_width: int = Field(
         1280, ge=64, le=3840, description="Largest FDF video width (the canvas is scaled down)"

@@ -1,0 +1,149 @@
+"""The alignment process: ``stitching.align`` in a process of its own, never on the event
+loop, behind the stream: niced (``align_nice``) and with one thread for OpenCV and numpy's
+BLAS (``align_threads``), so that a realignment takes the CPU the stream leaves and the stream
+keeps its rate; and how the service describes a model.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .child import Channel, ChildFailed, ChildProcess, reason, serve
+
+log = logging.getLogger(__name__)
+
+#: The thread-pool sizes of numpy's BLAS and of OpenMP, set in the alignment process.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+FramePair = tuple[np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class AlignRequest:
+    """service -> alignment process: align these pairs (at the working size: the cameras
+    are decoded at it), save the model to ``path``."""
+
+    pairs: list[FramePair]
+    path: str
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """alignment process -> service: :func:`align_and_save`'s description of the model, or
+    ``{"error": ...}``."""
+
+    result: dict[str, Any]
+
+
+class AlignProcess:
+    """``stitching.align`` in a process of its own (daemonic: it ends with the service),
+    started ahead of the first job so that a realignment does not wait for Python to start
+    and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
+    thread."""
+
+    def __init__(self, nice: int = 0, threads: int | None = None) -> None:
+        # The thread counts are read as the libraries load, before the child's first line.
+        env = {} if threads is None else {v: str(threads) for v in THREAD_VARIABLES}
+        self._child = ChildProcess(_align_main, "telestitch-align", nice=nice, env=env)
+        self.threads = threads
+        self._lock = threading.Lock()
+
+    @property
+    def pid(self) -> int | None:
+        return self._child.pid if self._child.alive else None
+
+    def _ensure(self) -> None:
+        if not self._child.alive:
+            self._child.start(self.threads)
+
+    def warm(self) -> None:
+        with self._lock:
+            try:
+                self._ensure()
+            except ChildFailed as exc:  # the first job tries again
+                log.warning("the alignment process did not start: %s", exc)
+
+    def run(self, pairs: list[FramePair], path: str) -> dict[str, Any]:
+        with self._lock:
+            try:
+                self._ensure()
+                return self._child.call(AlignRequest(pairs, path)).result
+            except ChildFailed as exc:
+                return {"error": f"the alignment process died: {exc}"}
+
+    def close(self) -> None:
+        self._child.stop()
+
+
+def _align_main(channel: Channel, threads: int | None) -> None:
+    import cv2
+
+    import stitching  # noqa: F401 - imported ahead of the first job
+
+    if threads is not None:
+        cv2.setNumThreads(threads)
+
+    def align(request: AlignRequest) -> AlignResult:
+        try:
+            return AlignResult(align_and_save(request.pairs, request.path))
+        except Exception as exc:  # a bug, not an AlignmentError: report it all the same
+            return AlignResult({"error": reason(exc)})
+
+    channel.ready()
+    serve(channel, align)
+
+
+def align_and_save(pairs: list[FramePair], path: str) -> dict[str, Any]:
+    """In the alignment process: align (the first pair with the others as ``more_pairs``),
+    save; the stats (or ``{"error": AlignmentError text}``)."""
+    import stitching
+
+    (ff, df), *more = pairs
+    try:
+        model = stitching.align(ff, df, more_pairs=more)
+    except stitching.AlignmentError as exc:
+        return {"error": str(exc)}
+    model.save(path)
+    result = describe_model(model)
+    result["stats"]["pairs"] = len(pairs)
+    return result
+
+
+def read_model_info(path: str) -> dict[str, Any]:
+    """Load a saved model (checks it is one) and describe it."""
+    import stitching
+
+    return describe_model(stitching.AlignmentModel.load(path))
+
+
+def describe_model(model: Any) -> dict[str, Any]:
+    """What status tells of a model: its stats (the held-out error as its RMS, p90 and
+    count: the per-cell map is for ``align --report``), canvas and image sizes."""
+    stats = dict(model.stats)
+    if isinstance(stats.get("holdout_px"), dict):
+        stats["holdout_px"] = {k: v for k, v in stats["holdout_px"].items() if k != "map"}
+    return {
+        "stats": _jsonable(stats),
+        "canvas_size": list(model.canvas_size),
+        "image_size": {n: list(model.image_size(n)) for n in ("ff", "df")},
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=lambda o: getattr(o, "tolist", str)(o)))
+
+
+def nice_of(pid: int | None) -> int | None:
+    """The process's nice value (None when it is not running)."""
+    if pid is None:
+        return None
+    try:
+        return os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        return None
