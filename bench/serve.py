@@ -1,6 +1,7 @@
 """``telestitch bench serve``: the live service under load, measured end to end.
 
-Two 1280x720 30 fps camera clips (the demo rig rendered along a path, H.264, looping file
+Two 30 fps camera clips (the demo rig rendered along a path at ``--size``, 1280x720 by
+default, H.264 or, with ``--camera-codec mjpeg``, MJPEG as a webcam sends it; looping file
 sources paced in real time) feed the service in its own process; one headless Chromium viewer
 plays the FDF video over WebRTC with the latency probe on. Printed: the frame rate the browser
 presents (per second, from requestVideoFrameCallback), capture-to-display latency p50 / p95,
@@ -20,7 +21,6 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,19 +30,9 @@ from server.clients import CHROMIUM, CHROMIUM_FLAGS
 from server.stats import percentiles
 from stitching.commands import size_arg
 
-from .clips import make_clips
+from .clips import CODECS, make_clips
+from .serve_report import REFERENCE_SIZE, compare_sizes, report
 from .service import ServiceUnderTest, cpu_seconds, process_tree, rss_mb
-
-TARGET_FPS = 30.0
-#: "30 fps sustained": outside the realignment window, the mean presented rate is at least
-#: 29.5 fps and no whole second shows fewer than 28 frames (1 s bins of a 30 fps stream
-#: carry 29-31 frames as frames straddle the bin edges).
-SUSTAINED_MEAN = 29.5
-SUSTAINED_MIN_SECOND = 28
-TARGET_P95_MS = 80.0
-REALIGN_MIN_FPS = 25.0
-REALIGN_MAX_S = 3.0
-SOAK_MAX_GROWTH_MB = 20.0
 
 
 def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -54,7 +44,26 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=30.0, help="measured streaming time")
     p.add_argument("--realign-at", type=float, default=10.0, help="s into the run (<0: never)")
     p.add_argument("--soak", type=float, default=0.0, help="then stream this long (s) for RSS")
-    p.add_argument("--size", type=size_arg, default=(1280, 720), help="camera size WxH")
+    p.add_argument(
+        "--size",
+        type=size_arg,
+        action="append",
+        help="camera size WxH (default 1280x720); repeatable: each size is run in turn, then "
+        "a table of them with the CPU of each against the 1280x720 run",
+    )
+    p.add_argument(
+        "--camera-codec",
+        choices=tuple(CODECS),
+        default="h264",
+        help="the camera clips' codec (mjpeg: what a USB webcam sends at 1080p)",
+    )
+    p.add_argument(
+        "--setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a setting of the service under test (e.g. align_nice=0), repeatable",
+    )
     p.add_argument("--fps", type=int, default=30, help="camera frame rate")
     p.add_argument("--work-dir", default="out/bench-serve", help="clips, state, logs")
     p.add_argument("--chromium", default=CHROMIUM)
@@ -97,17 +106,38 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.chromium).exists():
         print(f"bench serve needs Chromium at {args.chromium} (apt-get install chromium)")
         return 2
-    w, h = args.size
-    work = Path(args.work_dir)
+    settings = dict(item.split("=", 1) for item in args.setting)
+    runs = [
+        _run_size(args, size, settings, sync_playwright) for size in (args.size or [REFERENCE_SIZE])
+    ]
+    passed = all([report(results) for results in runs])
+    if len(runs) > 1:
+        passed &= compare_sizes(runs)
+    if args.json:
+        Path(args.json).write_text(json.dumps(runs[0] if len(runs) == 1 else runs, indent=1))
+    if not passed:
+        print("bench serve: a bound was missed (FAIL above)", file=sys.stderr)
+    return 0 if passed else 1
+
+
+def _run_size(args, size: tuple[int, int], settings: dict, sync_playwright) -> dict[str, Any]:
+    """One service on clips of ``size``, measured with Chromium viewers: its figures."""
+    w, h = size
+    work = Path(args.work_dir) / f"{w}x{h}-{args.camera_codec}"
     work.mkdir(parents=True, exist_ok=True)
-    clips = make_clips(work, (w, h), args.fps)
-    service = ServiceUnderTest(work, clips, args.fps, args.codec, max_viewers=args.viewers)
+    clips = make_clips(work, (w, h), args.fps, args.camera_codec)
+    service = ServiceUnderTest(
+        work, clips, args.fps, args.codec, max_viewers=args.viewers, settings=settings
+    )
     results: dict[str, Any] = {
         "size": [w, h],
         "fps_in": args.fps,
         "codec": args.codec,
+        "camera_codec": args.camera_codec,
+        "settings": settings,
         "cores": os.cpu_count(),
         "viewer_count": args.viewers,
+        "load_before": round(os.getloadavg()[0], 2),
     }
     try:
         service.wait(lambda: service.http.get("/api/health").status_code == 200, 120, "health")
@@ -122,12 +152,8 @@ def run(args: argparse.Namespace) -> int:
                 browser.close()
     finally:
         service.stop()
-    passed = report(results)
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
-    if not passed:
-        print("bench serve: a bound was missed (FAIL above)", file=sys.stderr)
-    return 0 if passed else 1
+    results["load_after"] = round(os.getloadavg()[0], 2)
+    return results
 
 
 #: The browser's own counters for the received video (WebRTC inbound-rtp statistics): frames,
@@ -266,6 +292,11 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         "output_size": status1["output"]["size"],
         "browser_frames": _browser_frames(inbound0, inbound1, wall),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
+        "camera_decoding": {
+            n: {k: c.get(k) for k in ("codec", "lowres", "decoded_size", "frame_size")}
+            for n, c in status1["cameras"].items()
+        },
+        "stages": status1.get("stages"),
     }
     out["cpu_share_pct"] = round((out["cpu_service_pct"] + out["cpu_browser_pct"]) / ncpu, 1)
     out["fps_outside_realign"] = fps
@@ -326,111 +357,3 @@ def _soak(seconds: float, service: ServiceUnderTest, page, pids: list[int]) -> d
         "browser_frames": frames,
         "stitch_fps_end": service.get("/api/status")["stitch"]["fps"],
     }
-
-
-def report(r: dict[str, Any]) -> bool:
-    """Print the figures, each bound beside its figure; whether every bound was met."""
-    p = print
-    missed: list[bool] = []
-
-    def _verdict(ok: bool) -> str:
-        if not ok:
-            missed.append(True)
-        return "PASS" if ok else "FAIL"
-
-    n = r.get("viewer_count", 1)
-    p(
-        f"\nbench serve: {r['size'][0]}x{r['size'][1]} cameras at {r['fps_in']} fps, "
-        f"{n} Chromium viewer{'s' if n > 1 else ''}, {r['cores']} cores, "
-        f"{r['seconds']} s measured"
-    )
-    p(f"  FDF video              {r['output_size'][0]}x{r['output_size'][1]} {r['codec']}")
-    out = r["fps_outside_realign"]
-    mean_out = sum(out) / len(out) if out else 0.0
-    ok = bool(out) and mean_out >= SUSTAINED_MEAN and min(out) >= SUSTAINED_MIN_SECOND
-    p(
-        f"  browser fps            mean {r['fps_mean']:.1f} (lowest second {r['fps_min']}); "
-        f"outside the realignment mean {mean_out:.1f}, lowest second "
-        f"{min(out) if out else '-'}  [{_verdict(ok)} {TARGET_FPS:.0f} fps sustained]"
-    )
-    p(f"  per second             {r['fps_per_second']}")
-    bf = r.get("browser_frames")
-    if bf:
-        p(
-            f"  browser per second     {bf['received']} received, {bf['decoded']} decoded, "
-            f"{bf['dropped']} dropped before display (WebRTC inbound-rtp), "
-            f"{bf.get('composited')} submitted for display (metadata.presentedFrames)"
-        )
-        p(
-            f"  browser ms per frame   jitter buffer {bf['jitter_ms']}, decode {bf['decode_ms']}, "
-            f"first packet to decoded {bf['processing_ms']}"
-        )
-    p(
-        f"  service stitched fps   {r['server_fps']:.1f} (cameras {r['camera_fps']}), "
-        f"worker ms p50 {r['stitch_ms_p50']} p95 {r['stitch_ms_p95']}"
-    )
-    l50, l95 = r["latency_p50_ms"], r["latency_p95_ms"]
-    if l50 is not None:
-        p(
-            f"  capture-to-display     p50 {l50:.1f} ms, p95 {l95:.1f} ms over "
-            f"{r['latency_samples']} frames  [{_verdict(l95 <= TARGET_P95_MS)} p95 <= "
-            f"{TARGET_P95_MS:.0f} ms]"
-        )
-    p(
-        f"  capture-to-encoder     p50 {r['pipeline_ms_p50']} ms, p95 {r['pipeline_ms_p95']} ms "
-        f"(of which the two cameras' capture skew p50 {r['pair_skew_ms_p50']} ms, "
-        f"p95 {r['pair_skew_ms_p95']} ms)"
-    )
-    p(
-        f"  received-to-display    p50 {r['received_to_display_p50_ms']} ms, "
-        f"p95 {r['received_to_display_p95_ms']} ms (the frame's last packet to its display, "
-        "in the browser)"
-    )
-    p(
-        f"  CPU                    service {r['cpu_service_pct']}% + browser "
-        f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"
-    )
-    _report_viewers(r.get("viewers") or [], _verdict)
-    ra = r.get("realign")
-    if ra:
-        in_use = ra.get("in_use_s")
-        ok = in_use is not None and in_use <= REALIGN_MAX_S
-        p(
-            f"  realign                HTTP {ra['http']}, new model in use after "
-            f"{'never' if in_use is None else f'{in_use:.2f} s'}  [{_verdict(ok)} <= "
-            f"{REALIGN_MAX_S:.0f} s]{'  error: ' + ra['error'] if ra.get('error') else ''}"
-        )
-        align_s = ra.get("align_s")
-        p(
-            f"{'':25s}of which stitching.align "
-            f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process)"
-        )
-        p(
-            f"  fps during realign     lowest second {ra['fps_min_during']} {ra['fps_during']}  "
-            f"[{_verdict(ra['fps_min_during'] >= REALIGN_MIN_FPS)} >= {REALIGN_MIN_FPS:.0f}]"
-        )
-    s = r.get("soak")
-    if s:
-        p(
-            f"  soak {s['seconds']:.0f} s              RSS {s['rss_mb_start']} MB at start, "
-            f"{s['rss_mb_after_warmup']} MB after {s['warmup_s']:.0f} s warm-up, "
-            f"{s['rss_mb_end']} MB at the end: growth {s['rss_growth_mb']} MB  "
-            f"[{_verdict(s['rss_growth_mb'] <= SOAK_MAX_GROWTH_MB)} <= {SOAK_MAX_GROWTH_MB:.0f}]"
-        )
-    return not missed
-
-
-def _report_viewers(viewers: list[dict[str, Any]], verdict: Callable[[bool], str]) -> None:
-    """Each page's figures, when there are several: every one is held to the bounds."""
-    if len(viewers) < 2:
-        return
-    for i, v in enumerate(viewers, 1):
-        p95 = v["latency_p95_ms"]
-        fps_ok = v["fps_mean"] >= SUSTAINED_MEAN - 0.5
-        p95_ok = p95 is not None and p95 <= TARGET_P95_MS
-        print(
-            f"  viewer {i:<2d}              fps mean {v['fps_mean']:.1f} (lowest second "
-            f"{v['fps_min']}) [{verdict(fps_ok)} >= {SUSTAINED_MEAN - 0.5:g}], "
-            f"capture-to-display p95 {'-' if p95 is None else f'{p95:.1f}'} ms "
-            f"[{verdict(p95_ok)} <= {TARGET_P95_MS:.0f}]"
-        )

@@ -67,7 +67,13 @@ def free_port() -> int:
 
 class ServiceUnderTest:
     def __init__(
-        self, work: Path, clips: dict[str, Path], fps: int, codec: str, max_viewers: int = 4
+        self,
+        work: Path,
+        clips: dict[str, Path],
+        fps: int,
+        codec: str,
+        max_viewers: int = 4,
+        settings: dict[str, str] | None = None,
     ) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -87,6 +93,7 @@ class ServiceUnderTest:
             TELESTITCH_LOG_LEVEL="warning",
             TELESTITCH_MAX_PEERS_PER_ADDRESS=str(max(4, max_viewers)),
         )
+        env.update({f"TELESTITCH_{k.upper()}": v for k, v in (settings or {}).items()})
         self._launch(work, env)
 
     def _launch(self, work: Path, env: dict[str, str]) -> None:

@@ -275,6 +275,15 @@ def print_table(rows: list[Row], calls: int, frames: int, repeat: int, load: tup
             f"{r.jitter_t:6.3f} {r.jitter_free:6.3f} {jr:5.2f}  "
             f"{'yes' if r.passes() else 'NO'}"
         )
+    for r in rows:
+        if r.rig == DEFAULT_RIG and r.size == (640, 480) and not r.error:
+            verdict = "PASS" if r.floor_ratio <= FLOOR_RATIO else "FAIL"
+            print(
+                f"the per-frame floor, {r.rig} {r.size[0]}x{r.size[1]}: stitch {r.ms:.2f} ms, "
+                f"one full-canvas remap through a plain scaling {r.floor_ms:.2f} ms (in blocks "
+                f"alternating with the stitch): {r.floor_ratio:.2f}x  "
+                f"[{verdict} <= {FLOOR_RATIO:g}x]"
+            )
     scaled = [r for r in rows if r.video is not None and not r.error]
     if scaled:
         print(

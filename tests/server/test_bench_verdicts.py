@@ -61,3 +61,34 @@ def test_with_several_viewers_each_one_is_held_to_the_bounds(capsys):
     for missed in ({"fps_mean": 25.0}, {"latency_p95_ms": 95.0}, {"latency_p95_ms": None}):
         assert serve.report(_figures(viewer_count=2, viewers=[good, {**good, **missed}])) is False
         assert "FAIL" in next(ln for ln in capsys.readouterr().out.splitlines() if "viewer 2" in ln)
+
+
+def test_several_sizes_are_tabled_and_each_ones_cpu_held_to_the_720p_runs(capsys):
+    """The 1080p run's service CPU within 1.3x of the 1280x720 run's in the same invocation."""
+    small = _figures(size=[640, 480], cpu_service_pct=50)
+    ref = _figures(size=[1280, 720], cpu_service_pct=80)
+    assert serve.compare_sizes([small, ref, _figures(size=[1920, 1080], cpu_service_pct=100)])
+    out = capsys.readouterr().out
+    assert "| 1920x1080 |" in out and "1.25x 1280x720 [PASS" in out
+    assert not serve.compare_sizes([ref, _figures(size=[1920, 1080], cpu_service_pct=110)])
+    assert "1.38x 1280x720 [FAIL" in capsys.readouterr().out
+    # Without a 1280x720 run there is nothing to hold it to, and the smaller size is not.
+    assert serve.compare_sizes([small, _figures(size=[1920, 1080], cpu_service_pct=300)])
+
+
+def test_the_report_says_the_conditions_decoding_and_stages(capsys):
+    stages = {
+        "decode": {"ff": {"ms_p50": 2.0, "ms_p95": 3.0}, "df": {"ms_p50": 2.1, "ms_p95": 3.1}},
+        "stitch": {"ms_p50": 5.0, "ms_p95": 7.0},
+        "encode": {"VP8": {"ms_p50": 4.0, "ms_p95": 6.0}},
+    }
+    decoding = {"codec": "mjpeg", "lowres": 1, "decoded_size": [960, 540], "frame_size": [640, 360]}
+    figures = _figures(
+        camera_codec="mjpeg", settings={"align_nice": "0"}, load_before=1.5, load_after=1.7,
+        stages=stages, camera_decoding={"ff": decoding},
+    )  # fmt: skip
+    assert serve.report(figures) is True
+    out = capsys.readouterr().out
+    assert "mjpeg clips, align_nice=0, load average 1.5 before, 1.7 after" in out
+    assert "lowres 1: decoded 960x540, handed on at 640x360" in out
+    assert "decode ff 2.0/3.0" in out and "stitch 5.0/7.0" in out and "encode VP8 4.0/6.0" in out
