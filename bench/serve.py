@@ -107,10 +107,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench serve needs Chromium at {args.chromium} (apt-get install chromium)")
         return 2
     settings = dict(item.split("=", 1) for item in args.setting)
-    runs = [
-        _run_size(args, size, settings, sync_playwright) for size in (args.size or [REFERENCE_SIZE])
-    ]
-    passed = all([report(results) for results in runs])
+    runs, passed = [], True
+    for size in args.size or [REFERENCE_SIZE]:
+        try:
+            runs.append(_run_size(args, size, settings, sync_playwright))
+        except RuntimeError as exc:  # this size's service never got going: on to the next
+            print(f"bench serve: {size[0]}x{size[1]}: {exc} [FAIL]", file=sys.stderr)
+            passed = False
+    passed &= all([report(results) for results in runs])
     if len(runs) > 1:
         passed &= compare_sizes(runs)
     if args.json:
