@@ -107,7 +107,7 @@ class StreamDecoder:
             frames = packet.decode()
             spent += time.perf_counter() - t0
             if not frames:
-                continue  # a threaded decoder's first packets, or the end's flush
+                continue  # a packet held back for reordering (B-frames), or the end's flush
             self.decode_ms.add(1e3 * spent / len(frames))
             spent = 0.0
             yield from frames
