@@ -6,7 +6,7 @@ shared memory or resampled again.
 - MJPEG (what webcams send at 1080p) is decoded at 1/2, 1/4 or 1/8 of its size (FFmpeg's
   ``lowres``: the IDCT drops the high frequencies) whenever that is still at least the
   working size;
-- other codecs decode at their size (with FFmpeg's slice threads where the stream has slices);
+- other codecs decode at their size with FFmpeg's decoder threads;
 - then one swscale pass converts to BGR and resamples to the working size together.
 
 The time of each stage (decoding, resampling) is kept for ``/api/status``.
@@ -62,9 +62,10 @@ class StreamDecoder:
     """One PyAV video stream's frames as BGR arrays at the working size.
 
     Set up before the stream's decoder opens (it opens on the first packet): ``lowres`` for
-    MJPEG where the working size allows it; slice threads, never frame threads: those would
-    hold back a frame per thread, and decode where the reader thread cannot time them (each
-    camera has its reader thread: two cameras decode on two cores already)."""
+    MJPEG where the working size allows it; decoder threads: frame threads for files (their
+    frames are decoded ahead of the clock), slice threads for live cameras (frame threads
+    would hold back a frame per thread). With frame threads the decode figure is the reader
+    thread's wait for a decoded frame, not the decoder's CPU time."""
 
     def __init__(
         self,
@@ -90,7 +91,7 @@ class StreamDecoder:
             self.lowres = lowres_for(self.codec, self.camera_size, self.size)
         if self.lowres:
             ctx.options = {**ctx.options, "lowres": str(self.lowres)}
-        ctx.thread_type = "SLICE"
+        ctx.thread_type = "SLICE" if live else "AUTO"
         if live:
             ctx.flags |= AV_CODEC_FLAG_LOW_DELAY
         self.decoded_size: tuple[int, int] | None = None
@@ -107,7 +108,7 @@ class StreamDecoder:
             frames = packet.decode()
             spent += time.perf_counter() - t0
             if not frames:
-                continue  # a packet held back for reordering (B-frames), or the end's flush
+                continue  # held back: frame threads' first packets, B-frames, the end's flush
             self.decode_ms.add(1e3 * spent / len(frames))
             spent = 0.0
             yield from frames

@@ -5,7 +5,8 @@ live ones; files paced in real time on one clock, so that recordings made togeth
 step, and looping); ``demo`` renders the FF and DF views of a
 ground-truth virtual rig (``stitching.scenes``) from a robot pose. A camera that drops is
 reopened with exponential backoff; its state (live / reconnecting / failed: why) and fps are
-published in :meth:`CameraFeed.status`.
+published in :meth:`CameraFeed.status`. Every camera's frames are handed on at the working size
+(``process_width``), decoded no larger than that needs (:mod:`server.decoding`).
 """
 
 from __future__ import annotations

@@ -93,7 +93,8 @@ def test_a_camera_is_decoded_no_larger_than_the_working_size_needs(
     assert status["decoded_size"] == decoded
     assert status["frame_size"] == [640, 360]
     assert image.shape == (360, 640, 3) and image.dtype == np.uint8
-    assert stages["decode"]["ms_p50"] > 0 and stages["resample"]["ms_p50"] > 0
+    # A file decodes with frame threads: its decode figure is the wait, at times ~0.
+    assert stages["decode"]["ms_p50"] is not None and stages["resample"]["ms_p50"] > 0
 
 
 def test_the_reduced_decode_shows_the_same_picture(tmp_path, clips):

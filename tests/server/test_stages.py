@@ -59,8 +59,10 @@ def test_status_and_metrics_give_each_stage_its_cost(tmp_path, carpark_videos):
         stages = status["stages"]
         for stage in ("decode", "resample"):
             for camera in ("ff", "df"):
-                assert stages[stage][camera]["ms_p50"] > 0, (stage, camera)
-                assert stages[stage][camera]["ms_p95"] >= stages[stage][camera]["ms_p50"]
+                ms = stages[stage][camera]
+                # Files decode with frame threads: the decode figure is the wait, at times ~0.
+                assert ms["ms_p50"] is not None and ms["ms_p95"] >= ms["ms_p50"], (stage, camera)
+        assert all(stages["resample"][camera]["ms_p50"] > 0 for camera in ("ff", "df"))
         for stage in ("copy_in", "stitch", "output", "copy_out"):
             assert stages[stage]["ms_p50"] > 0, stage
         assert status["cameras"]["ff"]["codec"] == "h264"
