@@ -97,6 +97,14 @@ def per_second_fps(times_ms: list[float], t0: float, t1: float) -> list[int]:
     return np.histogram(arr, bins=edges)[0].astype(int).tolist()
 
 
+def _realign_window_end_ms(realign: dict[str, Any]) -> float:
+    """The end (wall-clock ms) of a realignment's window: 2 s after the new model is in use
+    (or after the POST, had it failed), and at least 3 s after the POST."""
+    posted = realign["posted_ms"]
+    done = posted + 1000 * (realign.get("in_use_s") or 0)
+    return max(done, posted + 1000) + 2000
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         from playwright.sync_api import sync_playwright
@@ -259,6 +267,10 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     while job is not None and "in_use_s" not in realign and time.monotonic() < deadline:
         watch_realign()  # a realignment still running at the end of the window
         time.sleep(0.05)
+    if realign:
+        # Every second of the realignment's window must have been shown before it is counted
+        # (else its last second is only the part of it before the frames were read).
+        time.sleep(max(0.0, _realign_window_end_ms(realign) / 1000 - time.time()))
     wall = (t1 - t0) / 1000
     frames = page.evaluate("window.telestitch.stream.frameTimes")
     lat = page.evaluate("window.telestitch.probe.all")
@@ -307,8 +319,7 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     if realign:
         realign.setdefault("in_use_s", None)
         posted = realign["posted_ms"]
-        done = posted + 1000 * (realign.get("in_use_s") or 0)
-        w_end = max(done, posted + 1000) + 2000
+        w_end = _realign_window_end_ms(realign)
         window = per_second_fps(frames, posted, w_end)
         # Whole seconds before the realignment and after its window, for "sustained".
         before = per_second_fps(frames, t0, t0 + 1000 * int((posted - t0) // 1000))
