@@ -175,6 +175,7 @@ class IntegratedWarp:
         D[supported] = local - similar[supported]
         D = np.where(known[:, None], D, _extend(D, known, shape))
         overlap = overlap_vertices((similar + D).reshape(grid.shape), self.step, ff_size, df_valid)
+        overlap = _connected_to(overlap, known.reshape(shape))
         outside = (~overlap).astype(np.uint8)
         dist = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * self.step
         ramp = 1.0 - smoothstep(dist.reshape(-1) / self.transition)
@@ -222,11 +223,34 @@ def overlap_vertices(positions, step, ff_size, df_valid) -> np.ndarray:
 
 
 def unfolded(df_mesh: MeshWarp, ff_size, df_valid: np.ndarray) -> MeshWarp:
-    """``df_mesh`` (in FF px) with its folds outside the overlap opened (:func:`untangled`);
-    every vertex within one cell of the overlap stays, so the alignment there is kept."""
+    """``df_mesh`` (in FF px) with its folds opened (:func:`untangled`): first outside the
+    overlap, keeping every vertex within one cell of it so that the alignment there stays;
+    then, where a fold is left, anywhere (with the slivers next to it, under 2 % of the median
+    cell, so that the crease is not only squeezed flat). A fold inside the overlap is no
+    alignment to keep: two DF pixels cannot both show one FF pixel, so the data there
+    contradict each other (parallax, a plain floor) and a turned-over crease is the worse
+    error."""
     overlap = overlap_vertices(df_mesh.vertices, df_mesh.step, ff_size, df_valid)
     kept = cv2.dilate(overlap.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    return MeshWarp(df_mesh.image_size, df_mesh.step, untangled(df_mesh.vertices, kept))
+    v = untangled(df_mesh.vertices, kept)
+    if (cell_areas(v) <= 0).any():
+        v = untangled(v, np.zeros_like(kept), floor_share=0.02)
+    return MeshWarp(df_mesh.image_size, df_mesh.step, v)
+
+
+def _connected_to(mask: np.ndarray, seeds: np.ndarray, gap: int = 3) -> np.ndarray:
+    """The parts of ``mask`` within ``gap`` vertices of a part that holds a ``seeds`` vertex
+    (8-connected once each part is grown by ``gap``): where the extension far from the data
+    happens to carry the DF rim across the image into FF's frame, that stray band is not
+    overlap (weighting it as such folds the far field over); a strip of the rim next to
+    the data, cut off by a narrow gap, is."""
+    size = 2 * gap + 1
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8))
+    count, labels = cv2.connectedComponents(grown, connectivity=8)
+    touched = np.zeros(count, bool)
+    touched[labels[mask & seeds]] = True
+    touched[0] = False
+    return touched[labels] & mask
 
 
 def cell_areas(vertices: np.ndarray) -> np.ndarray:
@@ -243,14 +267,21 @@ def cell_areas(vertices: np.ndarray) -> np.ndarray:
     return np.stack([area(v00, v01, v10), area(v11, v10, v01)], axis=-1)
 
 
-def untangled(vertices: np.ndarray, keep: np.ndarray, iterations: int = 200) -> np.ndarray:
+def untangled(
+    vertices: np.ndarray,
+    keep: np.ndarray,
+    iterations: int = 200,
+    floor_share: float = 0.25,
+    reach: int = 0,
+) -> np.ndarray:
     """``vertices`` (rows, cols, 2) with every fold removed where possible.
 
     Where the warp hands over from following FF to the far-field similarity, the blend of
     two maps can turn the mesh over on itself (det J <= 0): a crease of doubled pixels. Each
-    vertex of a triangle whose signed area is under 1/4 of the median is moved to the mean
-    of its 4 neighbours (Jacobi steps of Laplacian smoothing, which opens a fold), except
-    the vertices in ``keep`` (rows, cols) bool (the overlap, where correspondences fix the
+    vertex of a triangle whose signed area is under ``floor_share`` of the median (0: only
+    the folded ones), and those within ``reach`` vertices of it, is moved to the mean of
+    its 4 neighbours (Jacobi steps of Laplacian smoothing, which opens a fold), except the
+    vertices in ``keep`` (rows, cols) bool (the overlap, where correspondences fix the
     map), until no such triangle is left or ``iterations`` steps are done.
     """
     v = vertices.copy()
@@ -259,11 +290,11 @@ def untangled(vertices: np.ndarray, keep: np.ndarray, iterations: int = 200) -> 
     areas = cell_areas(v)
     ok = np.isfinite(areas)
     # Fixed from the start: only a few vertices move.
-    floor = 0.25 * np.median(areas[ok]) if ok.any() else 0.0
+    floor = floor_share * np.median(areas[ok]) if ok.any() else 0.0
     for _ in range(iterations):
         areas = cell_areas(v)
         ok = np.isfinite(areas)
-        thin = (areas < floor) & ok
+        thin = ((areas < floor) | (areas <= 0)) & ok
         if not thin.any():
             break
         bad = np.zeros((rows, cols), bool)
@@ -272,6 +303,9 @@ def untangled(vertices: np.ndarray, keep: np.ndarray, iterations: int = 200) -> 
         bad[:-1, 1:] |= lower | upper
         bad[1:, :-1] |= lower | upper
         bad[1:, 1:] |= upper
+        if reach:
+            size = 2 * reach + 1
+            bad = cv2.dilate(bad.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
         bad &= ~keep & finite
         bad[[0, -1], :] = False
         bad[:, [0, -1]] = False

@@ -171,6 +171,38 @@ def test_untangled_opens_a_fold_and_keeps_the_kept_vertices():
     np.testing.assert_array_equal(out[keep], folded[keep])
 
 
+def test_unfolded_opens_a_fold_inside_the_overlap_and_moves_little_else():
+    """A crease where the DF lands inside FF (contradicting data: two DF pixels cannot show
+    one FF pixel) is opened too; vertices away from it stay where they were."""
+    from stitching.integration import cell_areas, unfolded
+
+    df_size, ff_size = (320, 240), (640, 480)
+    grid = MeshWarp.grid(df_size, 8.0)
+    positions = grid * 1.5 + 40.0  # every vertex lands inside FF
+    positions[12:14, 10:30, 1] -= 20.0  # a band pushed back over the rows above it
+    assert (cell_areas(positions) <= 0).any()
+    out = unfolded(MeshWarp(df_size, 8.0, positions), ff_size, np.ones(df_size[::-1], bool))
+    assert (cell_areas(out.vertices) > 0).all()
+    far = np.ones(grid.shape[:2], bool)
+    far[8:18, 6:34] = False
+    np.testing.assert_array_equal(out.vertices[far], positions[far])
+
+
+def test_a_stray_band_away_from_the_data_is_not_overlap():
+    """Only the parts of the overlap that hold a vertex with data weigh the warp towards the
+    local fit: a band the extension happens to carry into FF elsewhere does not."""
+    from stitching.integration import _connected_to
+
+    overlap = np.zeros((30, 40), bool)
+    overlap[5:15, 25:38] = True  # where the data are
+    overlap[20:28, 2:6] = True  # a stray band across the image
+    known = np.zeros_like(overlap)
+    known[8:12, 28:34] = True
+    out = _connected_to(overlap, known)
+    assert out[5:15, 25:38].all()
+    assert not out[20:28, 2:6].any()
+
+
 @pytest.mark.parametrize("rig_name", ["room_flir_ortho_rot270", "room_brown_stereo_rot90"])
 def test_lens_consensus_finds_ten_true_matches_among_sixty(rig_name):
     """Where SIFT finds ~10 true matches in a thin strip among ~60 (a wide fisheye's rim), the
