@@ -14,24 +14,42 @@ import pytest
 from ..shared_data import real_image
 
 
-def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) -> Path:
-    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ)."""
-    rng = np.random.default_rng(0)
+def write_frames(
+    path: Path,
+    frames,
+    size: tuple[int, int],
+    codec: str = "libx264",
+    fps: int = 30,
+    options: dict[str, str] | None = None,
+) -> Path:
+    """``frames`` (BGR arrays of ``size``) as a video file in ``codec``: H.264 in 4:2:0, or
+    MJPEG in 4:2:2 as webcams send it."""
+    pix_fmt = {"mjpeg": "yuvj422p", "libx264": "yuv420p"}[codec]
     with av.open(str(path), "w") as out:
-        stream = out.add_stream("libx264", rate=fps)
-        stream.width, stream.height = image.shape[1], image.shape[0]
-        stream.pix_fmt = "yuv420p"
-        stream.options = {"preset": "ultrafast", "crf": "18"}
+        stream = out.add_stream(codec, rate=fps)
+        stream.width, stream.height = size
+        stream.pix_fmt = pix_fmt
         stream.time_base = Fraction(1, fps)
-        for i in range(frames):
-            noisy = np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255)
-            frame = av.VideoFrame.from_ndarray(noisy.astype(np.uint8), format="bgr24")
+        stream.options = dict(options or {})
+        for i, image in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(image, format="bgr24")
             frame.pts = i
             for packet in stream.encode(frame):
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
     return path
+
+
+def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) -> Path:
+    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ)."""
+    rng = np.random.default_rng(0)
+    noisy = (
+        np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255).astype(np.uint8)
+        for _ in range(frames)
+    )
+    size = (image.shape[1], image.shape[0])
+    return write_frames(path, noisy, size, fps=fps, options={"preset": "ultrafast", "crf": "18"})
 
 
 @pytest.fixture(scope="session")

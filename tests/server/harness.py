@@ -116,30 +116,36 @@ class ServerProcess:
 
 
 @contextlib.contextmanager
+def chromium() -> Iterator[Any]:
+    """A headless Chromium (Playwright's Browser), closed after."""
+    require(CHROMIUM, "chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@contextlib.contextmanager
 def playing_page(server: ServerProcess, frames: int) -> Iterator[Any]:
     """``server`` started and healthy, and a headless Chromium page on its ``/`` that has
     shown more than ``frames`` frames; the browser closed and the server stopped after."""
     require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
-
     server.start()
     try:
         server.wait_healthy()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
+        with chromium() as browser:
+            page = browser.new_page()
+            page.goto(server.url + "/")
+            wait_for(
+                lambda: page.evaluate("window.telestitch.stream.frames") > frames,
+                60,
+                f"{frames} frames in the browser",
             )
-            try:
-                page = browser.new_page()
-                page.goto(server.url + "/")
-                wait_for(
-                    lambda: page.evaluate("window.telestitch.stream.frames") > frames,
-                    60,
-                    f"{frames} frames in the browser",
-                )
-                yield page
-            finally:
-                browser.close()
+            yield page
     finally:
         server.stop()
 

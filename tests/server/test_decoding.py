@@ -5,7 +5,6 @@ that is still at least the working size."""
 
 from __future__ import annotations
 
-from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -17,6 +16,7 @@ from server.decoding import lowres_for, working_size
 from server.settings import load_settings
 from server.sources import FrameBus, PyAVSource, make_sources
 
+from .conftest import write_frames
 from .harness import wait_for
 
 
@@ -28,23 +28,10 @@ def _scene(size: tuple[int, int]) -> np.ndarray:
 
 
 def write_clip(path: Path, codec: str, size: tuple[int, int], frames: int = 6) -> Path:
-    pix_fmt = {"mjpeg": "yuvj422p", "libx264": "yuv420p"}[codec]  # webcams send 4:2:2 MJPEG
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream(codec, rate=30)
-        stream.width, stream.height = size
-        stream.pix_fmt = pix_fmt
-        stream.time_base = Fraction(1, 30)
-        if codec == "libx264":
-            stream.options = {"preset": "ultrafast"}
-        image = _scene(size)
-        for i in range(frames):
-            frame = av.VideoFrame.from_ndarray(np.roll(image, i, axis=1), format="bgr24")
-            frame.pts = i
-            for packet in stream.encode(frame):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
-    return path
+    image = _scene(size)
+    options = {"preset": "ultrafast"} if codec == "libx264" else None
+    moving = (np.roll(image, i, axis=1) for i in range(frames))
+    return write_frames(path, moving, size, codec, options=options)
 
 
 @pytest.fixture(scope="module")

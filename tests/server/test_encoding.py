@@ -229,46 +229,38 @@ def test_a_reconnecting_page_gets_a_keyframe_within_a_second_and_the_other_plays
     after a network change): its first frame is shown within a second of its connection,
     and the other page's frame rate does not dip meanwhile: it shows as many frames a second
     as it did before."""
-    from playwright.sync_api import sync_playwright
-
-    from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
+    from .harness import CHROMIUM, ServerProcess, chromium, require, wait_for
 
     require(CHROMIUM, "chromium")
     server = ServerProcess(tmp_path / "state", tmp_path / "server.log").start()
     try:
         server.wait_healthy()
         wait_for(lambda: server.status()["model"], 120, "the demo's initial alignment", 0.5)
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
-            )
-            try:
-                watching, reconnecting = (browser.new_page() for _ in range(2))
-                for page in (watching, reconnecting):
-                    page.goto(server.url + "/?view=1")
-                for page in (watching, reconnecting):
-                    wait_for(
-                        lambda page=page: page.evaluate("window.telestitch.stream.frames") > 30,
-                        60,
-                        "both pages playing",
-                    )
-                time.sleep(WINDOW_S)
-                now = "performance.timeOrigin + performance.now()"
-                seq0 = server.status()["output"]["seq"]
-                t0 = watching.evaluate(now)
-                reconnecting.evaluate(RECONNECT)
-                first_ms = wait_for(
-                    lambda: reconnecting.evaluate("window.telestitch.stream.firstFrameMs"),
-                    20,
-                    "the reconnected page's first frame",
+        with chromium() as browser:
+            watching, reconnecting = (browser.new_page() for _ in range(2))
+            for page in (watching, reconnecting):
+                page.goto(server.url + "/?view=1")
+            for page in (watching, reconnecting):
+                wait_for(
+                    lambda page=page: page.evaluate("window.telestitch.stream.frames") > 30,
+                    60,
+                    "both pages playing",
                 )
-                time.sleep(max(0.0, WINDOW_S - (watching.evaluate(now) - t0) / 1000))
-                t1 = watching.evaluate(now)
-                stitched = (server.status()["output"]["seq"] - seq0) / ((t1 - t0) / 1000)
-                before = watching.evaluate(FPS_BETWEEN, [t0 - (t1 - t0), t0])
-                during = watching.evaluate(FPS_BETWEEN, [t0, t1])
-            finally:
-                browser.close()
+            time.sleep(WINDOW_S)
+            now = "performance.timeOrigin + performance.now()"
+            seq0 = server.status()["output"]["seq"]
+            t0 = watching.evaluate(now)
+            reconnecting.evaluate(RECONNECT)
+            first_ms = wait_for(
+                lambda: reconnecting.evaluate("window.telestitch.stream.firstFrameMs"),
+                20,
+                "the reconnected page's first frame",
+            )
+            time.sleep(max(0.0, WINDOW_S - (watching.evaluate(now) - t0) / 1000))
+            t1 = watching.evaluate(now)
+            stitched = (server.status()["output"]["seq"] - seq0) / ((t1 - t0) / 1000)
+            before = watching.evaluate(FPS_BETWEEN, [t0 - (t1 - t0), t0])
+            during = watching.evaluate(FPS_BETWEEN, [t0, t1])
     finally:
         server.stop()
         print(server.log_tail(10))

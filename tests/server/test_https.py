@@ -17,7 +17,7 @@ import pytest
 
 from server.settings import SettingsError, load_settings
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require
+from .harness import CHROMIUM, ServerProcess, chromium, require
 from .netpeers import https_client, plays_and_drives
 
 
@@ -88,7 +88,6 @@ def test_a_certificate_needs_its_key_and_readable_files(tmp_path, pair, monkeypa
 @pytest.mark.slow
 def test_the_page_plays_and_drives_over_https_and_wss(tmp_path, pair):
     require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
 
     cert, key = pair
     server = ServerProcess(tmp_path / "state", tmp_path / "server.log", tls_cert=cert, tls_key=key)
@@ -114,18 +113,12 @@ def test_the_page_plays_and_drives_over_https_and_wss(tmp_path, pair):
         )
         assert health.returncode == 0, health.stdout + health.stderr
         assert health.stdout.startswith("ok: https://")
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
-            )
-            try:
-                context = browser.new_context(ignore_https_errors=True)
-                page = context.new_page()
-                page.goto(server.url + "/")
-                assert page.evaluate("window.isSecureContext")
-                seen = plays_and_drives(page, server)
-            finally:
-                browser.close()
+        with chromium() as browser:
+            context = browser.new_context(ignore_https_errors=True)
+            page = context.new_page()
+            page.goto(server.url + "/")
+            assert page.evaluate("window.isSecureContext")
+            seen = plays_and_drives(page, server)
     finally:
         server.stop()
         print(server.log_tail(20))

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require, wait_for
+from .harness import CHROMIUM, ServerProcess, chromium, require, wait_for
 from .netpeers import Janus
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -37,7 +37,6 @@ def janus(tmp_path):
 
 def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
     require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
 
     server = ServerProcess(
         tmp_path / "state",
@@ -49,30 +48,24 @@ def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
         server.wait_healthy()
         # The demo's first alignment done: it would take the CPU the measurement needs.
         wait_for(lambda: server.status()["model"], 120, "the demo's initial alignment", 0.5)
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(f"{server.url}/janus.html?janus={janus.api}&id=1")
+            wait_for(
+                lambda: page.evaluate("window.telestitch.stream.frames") > 30,
+                60,
+                "frames through Janus",
             )
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(f"{server.url}/janus.html?janus={janus.api}&id=1")
-                wait_for(
-                    lambda: page.evaluate("window.telestitch.stream.frames") > 30,
-                    60,
-                    "frames through Janus",
-                )
-                time.sleep(2.0)  # warm-up
-                since = page.evaluate("performance.timeOrigin + performance.now()")
-                seq0, t0 = server.status()["output"]["seq"], time.monotonic()
-                time.sleep(SECONDS)
-                seen = page.evaluate(WINDOW, since)
-                produced = (server.status()["output"]["seq"] - seq0) / (time.monotonic() - t0)
-                size = page.evaluate(
-                    "[window.telestitch.video.videoWidth, window.telestitch.video.videoHeight]"
-                )
-                status = server.status()
-            finally:
-                browser.close()
+            time.sleep(2.0)  # warm-up
+            since = page.evaluate("performance.timeOrigin + performance.now()")
+            seq0, t0 = server.status()["output"]["seq"], time.monotonic()
+            time.sleep(SECONDS)
+            seen = page.evaluate(WINDOW, since)
+            produced = (server.status()["output"]["seq"] - seq0) / (time.monotonic() - t0)
+            size = page.evaluate(
+                "[window.telestitch.video.videoWidth, window.telestitch.video.videoHeight]"
+            )
+            status = server.status()
     finally:
         server.stop()
         print(server.log_tail(20))

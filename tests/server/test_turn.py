@@ -17,7 +17,7 @@ import pytest
 from server import turn
 from server.settings import SettingsError, load_settings
 
-from .harness import CHROMIUM, CHROMIUM_FLAGS, ServerProcess, require
+from .harness import CHROMIUM, ServerProcess, chromium, require
 from .netpeers import Coturn, plays_and_drives
 
 SECRET = "coturn-shared-secret-for-the-test"
@@ -104,7 +104,6 @@ SELECTED_PAIR = """async () => {
 @pytest.mark.slow
 def test_video_and_control_work_relay_only_through_coturn(tmp_path, coturn):
     require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
 
     server = ServerProcess(
         tmp_path / "state",
@@ -126,19 +125,13 @@ def test_video_and_control_work_relay_only_through_coturn(tmp_path, coturn):
         (given,) = config["iceServers"]
         expiry, name = given["username"].split(":")
         assert name == turn.PAGE and 0 < int(expiry) - time.time() <= 300
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS
-            )
-            try:
-                page = browser.new_page()
-                page.goto(f"{server.url}/#token={TOKEN}")
-                seen = plays_and_drives(page, server)
-                pair = page.evaluate(SELECTED_PAIR)
-                offer = page.evaluate("window.telestitch.stream.pc.localDescription.sdp")
-                answer = page.evaluate("window.telestitch.stream.pc.remoteDescription.sdp")
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page = browser.new_page()
+            page.goto(f"{server.url}/#token={TOKEN}")
+            seen = plays_and_drives(page, server)
+            pair = page.evaluate(SELECTED_PAIR)
+            offer = page.evaluate("window.telestitch.stream.pc.localDescription.sdp")
+            answer = page.evaluate("window.telestitch.stream.pc.remoteDescription.sdp")
     finally:
         server.stop()
         print(server.log_tail(20))
