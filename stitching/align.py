@@ -15,6 +15,7 @@ from .densify import FlowDensifier, PrewarpMatcher
 from .dlt import apply_homography, fit_homography, moving_dlt
 from .errors import AlignmentError
 from .features import Matches, SiftMatcher
+from .holdout import holdout_summary
 from .images import check_image, valid_mask
 from .inliers import InlierSelection, MultiHomographyInliers
 from .integration import IntegratedWarp, fit_similarity, unfolded
@@ -227,13 +228,7 @@ class Aligner:
 
         held_out = self.holdout(warp, df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
         held_out /= np.sqrt(np.abs(np.linalg.det(df_mesh.jacobians(df_pts))))
-        known = np.isfinite(held_out)
-        holdout = {
-            "rms": float(np.sqrt(np.mean(held_out[known] ** 2))) if known.any() else float("inf"),
-            "p90": float(np.percentile(held_out[known], 90)) if known.any() else float("inf"),
-            "n": int(known.sum()),
-            "map": holdout_map(ff_pts[known], held_out[known], ff_size),
-        }
+        holdout = holdout_summary(held_out, ff_pts, ff_size)
         if not holdout["rms"] <= MAX_HOLDOUT:
             raise AlignmentError(
                 f"the alignment's held-out error is {holdout['rms']:.1f} px RMS (limit "
@@ -301,23 +296,6 @@ class Aligner:
                 predicted = mesh.map_points(df_pts[out])
             errors[out] = np.linalg.norm(predicted - ff_pts[out], axis=1)
         return errors
-
-
-#: Cell (FF px) of the held-out error map in stats["holdout_px"]["map"].
-HOLDOUT_CELL = 32
-
-
-def holdout_map(ff_pts: np.ndarray, errors: np.ndarray, ff_size) -> dict:
-    """Where the model is unsure: the median held-out error (DF px) of the correspondences
-    in each HOLDOUT_CELL x HOLDOUT_CELL square of the FF image, as JSON-ready rows (None
-    where the square has none)."""
-    cols, rows = (int(np.ceil(n / HOLDOUT_CELL)) for n in ff_size)
-    cell = np.clip((ff_pts // HOLDOUT_CELL).astype(int), 0, [cols - 1, rows - 1])
-    index = cell[:, 1] * cols + cell[:, 0]
-    grid: list[float | None] = [None] * (rows * cols)
-    for i in np.unique(index):
-        grid[i] = round(float(np.median(errors[index == i])), 3)
-    return {"cell": HOLDOUT_CELL, "rows": [grid[r * cols : (r + 1) * cols] for r in range(rows)]}
 
 
 def _concat(parts) -> Matches:

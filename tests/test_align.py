@@ -187,6 +187,28 @@ def test_wide_images_are_aligned_at_the_working_width_and_the_model_scaled_up():
     assert frame.shape == (model.canvas_size[1], model.canvas_size[0], 3)
 
 
+def test_the_demo_rig_letterboxed_in_16_9_cameras_aligns():
+    """The demo's views as 1280x720 cameras would hand them on (a 4:3 picture between black
+    bars), at the 640x360 working size: aligned, within 1.5 px of the truth. (A few wrong
+    matches among its thousands of correspondences had put the held-out RMS over its limit.)"""
+    import cv2
+
+    from stitching.scenes import RIGS, render_pair
+
+    pair = render_pair(RIGS["pano_level"])
+
+    def boxed(image):
+        camera = np.zeros((720, 1280, 3), np.uint8)
+        camera[:, 160:1120] = cv2.resize(image, (960, 720), interpolation=cv2.INTER_LINEAR)
+        return cv2.resize(camera, (640, 360), interpolation=cv2.INTER_AREA)
+
+    model = stitching.align(boxed(pair.ff), boxed(pair.df))
+    truth = [(p + 0.5) * 0.75 - 0.5 + [80.0, 0.0] for p in (pair.truth_ff, pair.truth_df)]
+    errors = quality.alignment_errors(model, *truth)
+    assert np.sqrt(np.nanmean(errors**2)) <= 1.5
+    assert model.stats["holdout_px"]["rms"] <= 3.0
+
+
 def test_more_pairs_must_come_from_the_same_cameras(carpark):
     ff, df = carpark
     with pytest.raises(stitching.AlignmentError, match="pair 2 has other image sizes"):

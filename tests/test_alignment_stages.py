@@ -231,3 +231,20 @@ def test_lens_consensus_finds_ten_true_matches_among_sixty(rig_name):
     # (40 px) of the truth in the strip.
     error = np.linalg.norm(prior.map(df_truth[strip]) - ff_truth[strip], axis=1)
     assert np.nanpercentile(error, 90) < 40
+
+
+def test_a_few_gross_misses_do_not_swamp_the_held_out_estimate_but_many_count():
+    """Among hundreds of held-out correspondences predicted within a pixel, a few wrong
+    matches 100 px off (under 1 %) are counted apart, not in the RMS; 3 % of them are a
+    region the warp gets wrong, and they are in it."""
+    from stitching.holdout import holdout_summary
+
+    rng = np.random.default_rng(3)
+    ff_pts = rng.uniform(0, 640, (1000, 2)) * [1, 0.75]
+    errors = np.abs(rng.normal(0, 0.5, 1000))
+    errors[:5] = 100.0
+    few = holdout_summary(errors, ff_pts, (640, 480))
+    assert few["gross"] == 5 and few["rms"] < 1.0 and few["n"] == 1000
+    errors[:30] = 100.0
+    many = holdout_summary(errors, ff_pts, (640, 480))
+    assert many["gross"] == 30 and many["rms"] > 15.0
