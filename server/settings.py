@@ -20,6 +20,7 @@ from pydantic import (
     Field,
     SecretStr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -219,6 +220,33 @@ class Settings(BaseSettings):
         96, ge=96, le=127, description="RTP payload type of the SFU stream (the mountpoint's)"
     )
 
+    # Audio, and the operator's face on the robot (issue 17)
+    mic: str = Field(
+        "demo",
+        description="The robot's microphone, sent as Opus to every page: none, demo (a short "
+        "synthetic chime every 2 s), alsa:DEVICE (e.g. alsa:default, alsa:hw:1,0), "
+        "pulse:SOURCE or file:PATH (a WAV, looped)",
+    )
+    speaker: str = Field(
+        "none",
+        description="Where the driver's voice plays: none, alsa:DEVICE, pulse:SINK or "
+        "file:PATH (written as a 48 kHz mono WAV, silence where nobody spoke)",
+    )
+    duck_db: float = Field(
+        15.0,
+        ge=0,
+        le=60,
+        description="How far the microphone is turned down (dB) while the driver's voice "
+        "plays, so that the robot, which has no echo canceller, does not send it back",
+    )
+    duck_threshold_dbfs: float = Field(
+        -45.0,
+        ge=-100,
+        le=0,
+        description="The driver's voice ducks the microphone while its level (RMS of each "
+        "20 ms frame, dBFS) is at least this",
+    )
+
     # Teleoperation
     driver: Literal["sim", "rosbridge"] = Field(
         "sim",
@@ -311,6 +339,13 @@ class Settings(BaseSettings):
     def _check_camera(cls, value: str) -> str:
         parse_camera_uri(value)
         return value.strip()
+
+    @field_validator("mic", "speaker")
+    @classmethod
+    def _check_audio(cls, value: str, info: ValidationInfo) -> str:
+        from .audio import parse_audio_uri
+
+        return parse_audio_uri(value, info.field_name).uri
 
     @field_validator("token", mode="before")
     @classmethod
