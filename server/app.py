@@ -15,7 +15,7 @@ from fastapi.staticfiles import StaticFiles
 from .control import api as control
 from .control.access import GuardMiddleware, Refused
 from .metrics import Metrics
-from .routes import realign, status, webrtc
+from .routes import realign, robot, status, webrtc
 from .routes.status import Snapshots
 from .service import Service
 from .settings import Settings
@@ -35,13 +35,23 @@ def web_dir(settings: Settings) -> Path | None:
     return d if d.is_dir() else None
 
 
+def _page(request: Request, name: str, what: str) -> FileResponse:
+    static = web_dir(request.app.state.settings)
+    page = None if static is None else static / name
+    if page is None or not page.is_file():
+        raise HTTPException(404, f"this installation has no {what} page")
+    return FileResponse(page)
+
+
 @pages.get("/gui")
 async def gui(request: Request) -> FileResponse:
-    static = web_dir(request.app.state.settings)
-    page = None if static is None else static / "gui.html"
-    if page is None or not page.is_file():
-        raise HTTPException(404, "this installation has no GUI page")
-    return FileResponse(page)
+    return _page(request, "gui.html", "GUI")
+
+
+@pages.get("/robot")
+async def robot_screen(request: Request) -> FileResponse:
+    """The robot's own screen: the driver's camera, full screen, and who drives."""
+    return _page(request, "robot.html", "robot screen")
 
 
 @no_pages.get("/")
@@ -84,7 +94,8 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     # Host, body size, origin and content type are checked before a route reads anything.
     app.add_middleware(GuardMiddleware, guard=svc.teleop.hub.guard)
     app.add_exception_handler(Refused, refused)
-    for router in (status.probes, status.router, realign.router, webrtc.router, control.router):
+    routers = (status.probes, status.router, realign.router, webrtc.router, robot.router)
+    for router in (*routers, control.router):
         app.include_router(router)
     app.include_router(pages)
     static = web_dir(settings)

@@ -393,11 +393,25 @@ def opus_encoder() -> Any:
     return encoder
 
 
+#: Where Debian keeps ALSA's configuration (package libasound2-data).
+SYSTEM_ALSA_DIR = Path("/usr/share/alsa")
+
+
+def use_system_alsa_config() -> None:
+    """PyAV's wheel carries its own libasound, built to read its configuration (which names
+    every device, ``hw:1,0`` included) from its build directory (``/tmp/vendor/share/alsa``),
+    which no machine has: point it at the system's, unless told otherwise."""
+    if (SYSTEM_ALSA_DIR / "alsa.conf").is_file():
+        os.environ.setdefault("ALSA_CONFIG_DIR", str(SYSTEM_ALSA_DIR))
+        os.environ.setdefault("ALSA_CONFIG_PATH", str(SYSTEM_ALSA_DIR / "alsa.conf"))
+
+
 def open_device(spec: AudioSpec, mode: Literal["r", "w"]) -> Any:
     """An ALSA device or PulseAudio source / sink opened with PyAV. PyAV's own FFmpeg has no
     PulseAudio format, so ``pulse:NAME`` goes through ALSA's PulseAudio plugin (Debian's
     ``libasound2-plugins``), which takes its source or sink from ``PULSE_SOURCE`` /
     ``PULSE_SINK`` (and the server from ``PULSE_SERVER``)."""
+    use_system_alsa_config()
     options = {"sample_rate": str(SAMPLE_RATE), "channels": "1"} if mode == "r" else {}
     if spec.kind == "alsa":
         return av.open(spec.target, mode, format="alsa", options=options)

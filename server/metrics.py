@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
+from .audio import audio_metrics
+
 if TYPE_CHECKING:
     from .service import Service
     from .worker import OutputFrame
@@ -65,6 +67,7 @@ class _StatusCollector:
             1.0 if s["robot"]["link"]["connected"] else 0.0,
         )
         yield GaugeMetricFamily("telestitch_uptime_seconds", "Service uptime", s["uptime_s"])
+        yield from audio_metrics(s["audio"])
         yield _stages(s["stages"])
 
 

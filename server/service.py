@@ -12,12 +12,15 @@ from collections import deque
 from typing import Any
 
 from .alignment import AlignmentManager
+from .audio import Audio, parse_audio_uri
 from .control.teleop import Teleop
 from .demo import DEFAULT_RIG
 from .pairing import Pairer
+from .playback import PlaybackClock
 from .settings import Settings
-from .sources import CameraFeed, FrameBus, PoseProvider, Source, make_sources
+from .sources import CameraFeed, FrameBus, PoseProvider, PyAVSource, Source, make_sources
 from .stats import percentiles
+from .uplink import Uplink
 from .webrtc import FrameHub, WebRTCServer
 from .worker import OutputFrame, WorkerClient
 
@@ -65,7 +68,17 @@ class Service:
             nice=settings.align_nice,
             threads=settings.align_threads,
         )
-        self.webrtc = WebRTCServer(settings, self.hub, on_frame=self._sent)
+        # The microphone plays a file or the demo on the file cameras' clock: in step with them.
+        clock = next((s.clock for s in self.sources if isinstance(s, PyAVSource)), PlaybackClock())
+        self.audio = Audio(
+            parse_audio_uri(settings.mic, "mic"),
+            parse_audio_uri(settings.speaker, "speaker"),
+            clock,
+            settings.duck_db,
+            settings.duck_threshold_dbfs,
+        )
+        self.uplink = Uplink(self.audio, self.teleop.hub)
+        self.webrtc = WebRTCServer(settings, self.hub, on_frame=self._sent, uplink=self.uplink)
         self.pipeline_ms: deque[float] = deque(maxlen=600)
         self.metrics: Any = None  # set by the app (server.metrics.Metrics)
         self.snapshots: Any = None  # set by the app (server.routes.status.Snapshots)
@@ -118,6 +131,7 @@ class Service:
         for source in self.sources:
             source.start()
         self.worker.start()
+        self.audio.start(self.loop)
         self.webrtc.start()
         await self.alignment.start()
         await self.teleop.start()
@@ -127,6 +141,7 @@ class Service:
     async def stop(self) -> None:
         await self.teleop.stop()
         await self.webrtc.close()
+        await self.audio.stop()
         await self.alignment.close()
         for source in self.sources:
             source.stop()
@@ -199,6 +214,7 @@ class Service:
             "control": {**self.teleop.hub.status(), "ground_error": self.teleop.ground_error},
             "model": a["model"],
             "alignment": {"notice": a["notice"], "job": a["job"], "process": a["process"]},
+            "audio": self.uplink.status(),
             "latency": {
                 "probe": self.settings.latency_probe,
                 "pipeline_ms_p50": pipeline_p50,

@@ -12,6 +12,9 @@ per codec (``server.encoding``).
   same display refresh as the next one. aiortc does
   not know this extension: it is added to the extensions aiortc answers with, and each
   sender's extension map writes it.
+- Audio and the driver's camera (``server.uplink``): each page also gets the robot's
+  microphone, and the driver's page may send its voice and camera; a robot screen's page
+  (``show="face"``) gets the driver's camera instead of the FDF video.
 - The encoders do no conversion: the frame was stitched, converted to I420 and wrapped in an
   ``av.VideoFrame`` by the stitching worker and its feeder thread.
 """
@@ -43,6 +46,7 @@ from .control.access import Refused
 from .encoding import CodecStream, FrameClock, ViewerTrack
 from .settings import Settings
 from .sfu import SfuPublisher, rtp_target, sfu_codec
+from .uplink import FaceTrack, Uplink, UplinkRequest
 from .worker import OutputFrame
 
 log = logging.getLogger(__name__)
@@ -139,10 +143,13 @@ class Viewer:
 class WebRTCServer:
     """Answers offers; keeps one peer connection per viewer."""
 
-    def __init__(self, settings: Settings, hub: FrameHub, on_frame: Any = None) -> None:
+    def __init__(
+        self, settings: Settings, hub: FrameHub, on_frame: Any = None, uplink: Uplink | None = None
+    ) -> None:
         self.settings = settings
         self.hub = hub
         self.on_frame = on_frame
+        self.uplink = uplink
         self.clock = FrameClock()
         self.streams: dict[str, CodecStream] = {}  # by codec (mime type, lower case)
         self.viewers: dict[str, Viewer] = {}
@@ -240,7 +247,13 @@ class WebRTCServer:
             why = f"{s.max_peers_per_address} viewers are connected from {address}: no more"
             raise Refused(503, "full", why, 5.0)
 
-    async def answer(self, sdp: Any, kind: Any, address: str = "local") -> dict[str, str]:
+    async def answer(
+        self, sdp: Any, kind: Any, address: str = "local", request: UplinkRequest | None = None
+    ) -> dict[str, Any]:
+        """The answer to a page's offer; ``request`` says what the page is (its control
+        connection, its operator's name, what it shows: ``server.uplink``)."""
+        request = request or UplinkRequest()
+        face = request.show == "face" and self.uplink is not None
         sdp = force_dtls_server(check_offer(sdp, kind))
         # Only what costs counts: a malformed offer is refused as cheaply as it was checked.
         self._admit(address)
@@ -261,18 +274,23 @@ class WebRTCServer:
         try:
             # The transceiver exists before the offer is applied: aiortc settles the codecs
             # while applying it, from the transceiver's preferences.
-            transceiver = pc.addTransceiver(track, direction="sendonly")
+            shown = FaceTrack(self.uplink.face) if face else track
+            transceiver = pc.addTransceiver(shown, direction="sendonly")
             transceiver.setCodecPreferences(self._codecs())
             if self.settings.zero_playout_delay and not aiortc_shim.zero_playout_delay(
                 transceiver.sender
             ):
                 log.warning("this aiortc has no header extension map: zero playout delay is off")
+            peer = self.uplink.prepare(pc, viewer.id, request, address) if self.uplink else None
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type="offer"))
             if transceiver.mid is None:
                 raise OfferError("the offer has no video section")
+            sends = self.uplink.settle(pc, peer) if self.uplink and peer else None
             answer = await pc.createAnswer()
             await pc.setLocalDescription(answer)
-            track.use(self._stream(answered_codec(pc.localDescription.sdp)), transceiver.sender)
+            if not face:
+                codec = answered_codec(pc.localDescription.sdp)
+                track.use(self._stream(codec), transceiver.sender)
         except OfferError:
             await self._drop(viewer)
             raise
@@ -280,11 +298,13 @@ class WebRTCServer:
             await self._drop(viewer)
             raise OfferError(f"cannot answer this offer: {type(exc).__name__}: {exc}") from None
         desc = pc.localDescription
-        return {"sdp": desc.sdp, "type": desc.type, "viewer": viewer.id}
+        return {"sdp": desc.sdp, "type": desc.type, "viewer": viewer.id, "uplink": sends}
 
     async def _drop(self, viewer: Viewer) -> None:
         if self.viewers.pop(viewer.id, None) is None:
             return
+        if self.uplink is not None:
+            self.uplink.leave(viewer.id)
         with contextlib.suppress(Exception):
             viewer.track.stop()
         with contextlib.suppress(Exception):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Coroutine
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
@@ -12,7 +12,8 @@ from pydantic import BaseModel, Field
 from starlette.responses import Response
 
 from .. import turn
-from ..control.access import client_address
+from ..control.access import TOKEN_HEADER, client_address
+from ..uplink import UplinkRequest
 from ..webrtc import OfferError
 from . import Svc, viewer
 
@@ -56,12 +57,33 @@ router = APIRouter(dependencies=[Depends(viewer)], route_class=MalformedIs400)
 class Offer(BaseModel):
     sdp: str = Field(min_length=1, description="The browser's SDP offer")
     type: str = Field("offer", description="Must be 'offer'")
+    client: str | None = Field(
+        None,
+        max_length=32,
+        description="The page's control connection (the id of /ws/control's hello): a page "
+        "may send its voice and camera only as that connection, and only while it drives",
+    )
+    name: str | None = Field(
+        None, max_length=40, description="The operator's name, shown on the robot's screen"
+    )
+    show: Literal["fdf", "face"] = Field(
+        "fdf",
+        description="fdf: the stitched video; face: the driver's camera (the robot's own "
+        "screen, /robot)",
+    )
+
+
+class Uplink(BaseModel):
+    talk: bool = Field(description="The server takes this page's voice (while it drives)")
+    camera: bool = Field(description="The server takes this page's camera (while it drives)")
+    why: str | None = Field(description="Why not, when it does not")
 
 
 class Answer(BaseModel):
     sdp: str
     type: str
     viewer: str
+    uplink: Uplink | None = None
 
 
 @router.get(
@@ -90,8 +112,9 @@ async def webrtc_config(svc: Svc, response: Response) -> dict[str, Any]:
     },
 )
 async def offer(offer: Offer, request: Request, svc: Svc) -> Answer:
+    page = UplinkRequest(offer.client, offer.name, request.headers.get(TOKEN_HEADER), offer.show)
     try:
-        answer = await svc.webrtc.answer(offer.sdp, offer.type, client_address(request.scope))
+        answer = await svc.webrtc.answer(offer.sdp, offer.type, client_address(request.scope), page)
     except OfferError as exc:
         raise HTTPException(400, str(exc)) from None
     return Answer(**answer)

@@ -17,6 +17,7 @@ from server.audio import (
     FRAME_SAMPLES,
     SAMPLE_RATE,
     SILENCE_DBFS,
+    Audio,
     AudioSpec,
     Ducker,
     Microphone,
@@ -26,8 +27,11 @@ from server.audio import (
     demo_chime,
     parse_audio_uri,
 )
+from server.control.drivers import SimDriver
+from server.control.hub import ControlHub
 from server.playback import PlaybackClock
 from server.settings import SettingsError, load_settings
+from server.uplink import Peer, Uplink, UplinkRequest
 
 
 @pytest.fixture(autouse=True)
@@ -249,3 +253,60 @@ def test_file_speaker_is_a_timeline(tmp_path):
     gap_s = (starts[1] - starts[0]) / SAMPLE_RATE
     assert gap_s == pytest.approx(0.7, abs=0.06)  # 0.2 s of voice, then 0.5 s of silence
     assert dominant_hz(pcm[loud[0] : loud[0] + 4800]) == pytest.approx(700, abs=15)
+
+
+# --------------------------------------------------------------------------- who may send
+
+
+def uplink_with(tmp_path, **settings) -> tuple[Uplink, ControlHub]:
+    """An uplink over a real control hub (no peer connection: its rules alone)."""
+    hub = ControlHub(load_settings(**settings), SimDriver())
+    audio = Audio(
+        AudioSpec("none"), AudioSpec("file", str(tmp_path / "s.wav")), PlaybackClock(), 15, -45
+    )
+    return Uplink(audio, hub), hub
+
+
+def test_only_the_control_connection_named_from_its_address_with_the_token_may_send(tmp_path):
+    up, hub = uplink_with(tmp_path, token="s3cret")
+    page = hub.connect("s3cret", "10.0.0.5")
+    ok = up._binding(UplinkRequest(client=page.id, token="s3cret"), "10.0.0.5")
+    assert ok == (page.id, None)
+    for request, address, words in [
+        (UplinkRequest(client=page.id), "10.0.0.5", "needs the robot's token"),
+        (UplinkRequest(client=page.id, token="guess"), "10.0.0.5", "wrong token"),
+        (UplinkRequest(client=page.id, token="s3cret"), "10.0.0.9", "no control connection"),
+        (UplinkRequest(client="c999", token="s3cret"), "10.0.0.5", "no control connection"),
+        (UplinkRequest(token="s3cret"), "10.0.0.5", "named no control connection"),
+    ]:
+        client, why = up._binding(request, address)
+        assert client is None and words in why, (request, why)
+
+
+def test_only_the_driver_is_heard_while_connected(tmp_path):
+    up, hub = uplink_with(tmp_path)
+    a, b = hub.connect(None), hub.connect(None)
+    pa = Peer("p1", a.id, "Ana", None)
+    pb = Peer("p2", b.id, "Bo", None)
+    refused = Peer("p3", None, "X", "the page named no control connection")
+    up.peers.update({p.id: p for p in (pa, pb, refused)})
+    assert not any(up.may_send(p) for p in (pa, pb, refused)) and up.driver() is None
+    hub.handle(a, '{"type": "take"}')
+    assert up.may_send(pa) and not up.may_send(pb) and not up.may_send(refused)
+    assert up.face_status()["driver"] == "Ana"
+    hub.handle(a, '{"type": "release"}')
+    hub.handle(b, '{"type": "take"}')
+    assert up.may_send(pb) and not up.may_send(pa) and up.driver()["name"] == "Bo"
+
+
+def test_bench_prints_the_cpu_audio_adds(capsys):
+    from bench.serve_report import report_audio
+
+    base = {"size": [1280, 720], "cpu_browser_pct": 40.0}
+    runs = [
+        {**base, "settings": {"mic": "none"}, "cpu_service_pct": 80.0, "audio_packets_per_s": 0},
+        {**base, "settings": {"mic": "demo"}, "cpu_service_pct": 83.5, "audio_packets_per_s": 50},
+    ]
+    report_audio(runs)
+    out = capsys.readouterr().out
+    assert "80.0% -> 83.5%" in out and "(+3.5)" in out and "adds +3.5% of a core" in out
