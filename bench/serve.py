@@ -7,7 +7,9 @@ plays the FDF video over WebRTC with the latency probe on. Printed: the frame ra
 presents (per second, from requestVideoFrameCallback), capture-to-display latency p50 / p95,
 the CPU share of the service and of the browser, and a ``POST /api/realign`` during the run
 (fps throughout, time until the new model is in use). ``--soak 600`` then keeps streaming for
-ten minutes and reports the service's memory (RSS) growth after a warm-up.
+ten minutes and reports the service's memory (RSS) growth after a warm-up. ``--audio`` runs
+each size twice, with the robot's microphone off (``mic=none``) and on (``mic=demo``, sent to
+the viewer as Opus), without the realignment, and prints the CPU that audio adds.
 
 Targets: 30 fps sustained (see SUSTAINED_MEAN),
 latency p95 <= 80 ms on loopback, >= 25 fps throughout a realignment with the new model in use
@@ -31,7 +33,7 @@ from server.stats import percentiles
 from stitching.commands import size_arg
 
 from .clips import CODECS, make_clips
-from .serve_report import REFERENCE_SIZE, compare_sizes, report
+from .serve_report import REFERENCE_SIZE, compare_sizes, report, report_audio
 from .service import ServiceUnderTest, cpu_seconds, process_tree, rss_mb
 
 
@@ -80,6 +82,12 @@ def add_command(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="Chromium pages watching at once; each one's fps and capture-to-display p95 are "
         "printed (the first one's figures are those above them)",
     )
+    p.add_argument(
+        "--audio",
+        action="store_true",
+        help="run each size with mic=none, then mic=demo (no realignment), and print the CPU "
+        "the audio adds to the service and the browser",
+    )
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=run)
     return p
@@ -107,16 +115,25 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench serve needs Chromium at {args.chromium} (apt-get install chromium)")
         return 2
     settings = dict(item.split("=", 1) for item in args.setting)
+    # With --audio, each size twice: the microphone off, then on (the realignment's CPU,
+    # seconds of it, would drown the difference).
+    mics = ("none", "demo") if args.audio else (None,)
+    if args.audio:
+        args.realign_at = -1.0
     runs, passed = [], True
     for size in args.size or [REFERENCE_SIZE]:
-        try:
-            runs.append(_run_size(args, size, settings, sync_playwright))
-        except RuntimeError as exc:  # this size's service never got going: on to the next
-            print(f"bench serve: {size[0]}x{size[1]}: {exc} [FAIL]", file=sys.stderr)
-            passed = False
+        for mic in mics:
+            chosen = settings if mic is None else {**settings, "mic": mic}
+            try:
+                runs.append(_run_size(args, size, chosen, sync_playwright))
+            except RuntimeError as exc:  # this size's service never got going: on to the next
+                print(f"bench serve: {size[0]}x{size[1]}: {exc} [FAIL]", file=sys.stderr)
+                passed = False
     passed &= all([report(results) for results in runs])
-    if len(runs) > 1:
-        passed &= compare_sizes(runs)
+    if len({tuple(r["size"]) for r in runs}) > 1:
+        passed &= compare_sizes([r for r in runs if r["settings"].get("mic") != "none"])
+    if args.audio:
+        report_audio(runs)
     if args.json:
         Path(args.json).write_text(json.dumps(runs[0] if len(runs) == 1 else runs, indent=1))
     if not passed:
@@ -294,6 +311,9 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         "cpu_service_pct": round(sum(used[p] for p in server_pids if p in used) / wall * 100, 1),
         "cpu_browser_pct": round(sum(used[p] for p in browser_pids if p in used) / wall * 100, 1),
         "output_size": status1["output"]["size"],
+        "audio_packets_per_s": round(
+            (status1["audio"]["packets_out"] - status0["audio"]["packets_out"]) / wall, 1
+        ),
         "browser_frames": _browser_frames(inbound0, inbound1, wall),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
         "camera_decoding": {

@@ -177,6 +177,29 @@ def _report_stages(stages: dict[str, Any] | None) -> None:
     print(f"  stages ms p50/p95      {', '.join(parts)}")
 
 
+def report_audio(runs: list[dict[str, Any]]) -> None:
+    """``--audio``: each size's run with the microphone off beside its run with it on, and
+    the CPU (% of one core) that the audio adds to the service and to the browser."""
+    for quiet in (r for r in runs if r["settings"].get("mic") == "none"):
+        loud = next(
+            (r for r in runs if r["size"] == quiet["size"] and r["settings"].get("mic") == "demo"),
+            None,
+        )
+        if loud is None:
+            continue
+        service = loud["cpu_service_pct"] - quiet["cpu_service_pct"]
+        browser = loud["cpu_browser_pct"] - quiet["cpu_browser_pct"]
+        print(
+            f"\nbench serve: audio at {quiet['size'][0]}x{quiet['size'][1]}: service "
+            f"{quiet['cpu_service_pct']}% -> {loud['cpu_service_pct']}% of a core "
+            f"({service:+.1f}), browser {quiet['cpu_browser_pct']}% -> "
+            f"{loud['cpu_browser_pct']}% ({browser:+.1f}): the robot's microphone adds "
+            f"{service + browser:+.1f}% of a core, sending {loud['audio_packets_per_s']} Opus "
+            f"packets/s (mic=none: {quiet['audio_packets_per_s']}); one run each, so the "
+            "difference carries the runs' noise"
+        )
+
+
 def compare_sizes(runs: list[dict[str, Any]]) -> bool:
     """The runs of one invocation side by side, and each larger camera size's service CPU
     against the 1280x720 run's (PASS within :data:`CPU_RATIO_TO_720P`); whether all pass."""
