@@ -310,3 +310,88 @@ def test_bench_prints_the_cpu_audio_adds(capsys):
     report_audio(runs)
     out = capsys.readouterr().out
     assert "80.0% -> 83.5%" in out and "(+3.5)" in out and "adds +3.5% of a core" in out
+
+
+def directions(sdp: str) -> list[tuple[str, str]]:
+    """(kind, direction) of each m= section of ``sdp``."""
+    out = []
+    for section in sdp.split("\nm=")[1:]:
+        kind = section.split(" ", 1)[0]
+        found = [d for d in ("sendrecv", "sendonly", "recvonly", "inactive") if f"a={d}" in section]
+        out.append((kind, found[0] if found else "sendrecv"))
+    return out
+
+
+async def page_offer(audio: str, camera: bool) -> str:
+    """A browser-like offer made by aiortc: the FDF video, audio ``audio``, a camera."""
+    from aiortc import RTCPeerConnection
+
+    pc = RTCPeerConnection()
+    pc.addTransceiver("video", direction="recvonly")
+    pc.addTransceiver("audio", direction=audio)
+    if camera:
+        pc.addTransceiver("video", direction="sendonly")
+    await pc.setLocalDescription(await pc.createOffer())
+    sdp = pc.localDescription.sdp
+    await pc.close()
+    return sdp
+
+
+@pytest.mark.parametrize(
+    ("mic", "speaker", "token", "audio", "camera", "answered"),
+    [
+        # A page with the token, naming its control connection: its voice and camera taken.
+        (
+            "demo",
+            "file",
+            "s3cret",
+            "sendrecv",
+            True,
+            [("audio", "sendrecv"), ("video", "recvonly")],
+        ),
+        # Without the token: it gets the microphone, and sends nothing.
+        ("demo", "file", None, "sendrecv", True, [("audio", "sendonly"), ("video", "inactive")]),
+        ("none", "file", None, "sendrecv", True, [("audio", "inactive"), ("video", "inactive")]),
+        # No speaker: no voice from anyone; the camera still goes to the robot's screen.
+        (
+            "demo",
+            "none",
+            "s3cret",
+            "sendrecv",
+            True,
+            [("audio", "sendonly"), ("video", "recvonly")],
+        ),
+        # A view-only page offers to receive only.
+        ("demo", "file", None, "recvonly", False, [("audio", "sendonly")]),
+    ],
+)
+def test_the_answer_says_what_the_server_takes(
+    tmp_path, mic, speaker, token, audio, camera, answered
+):
+    """The real signalling path (WebRTCServer.answer with aiortc, offers made by aiortc as a
+    browser would): the server's answer refuses the page's media by its directions."""
+    import asyncio
+
+    from server.webrtc import FrameHub, WebRTCServer
+
+    async def run() -> tuple[str, dict]:
+        settings = load_settings(token="s3cret", state_dir=tmp_path)
+        hub = ControlHub(settings, SimDriver())
+        out = AudioSpec("file", str(tmp_path / "s.wav")) if speaker == "file" else AudioSpec("none")
+        sound = Audio(parse_audio_uri(mic, "mic"), out, PlaybackClock(), 15, -45)
+        server = WebRTCServer(settings, FrameHub(), uplink=Uplink(sound, hub))
+        page = hub.connect("s3cret", "127.0.0.1")
+        request = UplinkRequest(client=page.id, token=token)
+        try:
+            answer = await server.answer(
+                await page_offer(audio, camera), "offer", "127.0.0.1", request
+            )
+        finally:
+            await server.close()
+        return answer["sdp"], answer["uplink"]
+
+    sdp, uplink = asyncio.run(run())
+    assert directions(sdp)[1:] == answered
+    assert uplink["talk"] == (answered[0][1] == "sendrecv")
+    if token is None:
+        assert "token" in uplink["why"]
