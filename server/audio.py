@@ -70,8 +70,10 @@ MAX_FILE_S = 600.0
 #: Operator frames the speaker thread may have queued (s of sound) before it drops them.
 SPEAKER_QUEUE_S = 0.5
 #: A file speaker whose queue (written ahead of its clock) is this long drops (s), as a full
-#: device buffer would; an underrun (nothing came) is filled with silence.
-SPEAKER_AHEAD_S = 0.2
+#: device buffer would; an underrun (nothing came) is filled with silence. Three frames: a
+#: burst of late frames must not become lasting delay (the input rate is the output rate, so
+#: a queue, once there, stays).
+SPEAKER_AHEAD_S = 0.06
 
 AUDIO_URI_HELP = {
     "mic": "use none, demo, alsa:DEVICE, pulse:SOURCE or file:PATH (a WAV)",
@@ -461,6 +463,7 @@ class Speaker(threading.Thread):
         self.dropped = 0  # frames the queue had no room for
         self.started_at: float | None = None  # a file's: time.time() of its sample 0
         self.samples = 0  # written to a file (silence included)
+        self.queued_s = 0.0  # a file's: how far its writing was ahead of its clock (s)
         self._queue: queue.Queue[tuple[np.ndarray, int]] = queue.Queue(
             int(SPEAKER_QUEUE_S / FRAME_S)
         )
@@ -529,6 +532,7 @@ class Speaker(threading.Thread):
                 # writeframes rewrites the header each time: the file is readable while open.
                 out.writeframes(mono.tobytes())
                 self.samples += mono.size
+                self.queued_s = (self.samples - played) / SAMPLE_RATE
 
     def _write_device(self) -> None:
         container = open_device(self.spec, "w")
@@ -557,6 +561,7 @@ class Speaker(threading.Thread):
             "dropped": self.dropped,
             "started_at": self.started_at,
             "samples": self.samples,
+            "queued_ms": round(self.queued_s * 1000, 1),
         }
 
 

@@ -3,6 +3,7 @@ model of the carpark pair, JPEG frames for the RTSP servers."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -14,8 +15,15 @@ import pytest
 from ..shared_data import real_image
 
 
-def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) -> Path:
-    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ)."""
+def write_video(
+    path: Path,
+    image: np.ndarray,
+    frames: int = 30,
+    fps: int = 30,
+    edit: Callable[[int, np.ndarray], None] | None = None,
+) -> Path:
+    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ);
+    ``edit(i, frame)`` may draw into frame ``i`` first."""
     rng = np.random.default_rng(0)
     with av.open(str(path), "w") as out:
         stream = out.add_stream("libx264", rate=fps)
@@ -25,7 +33,10 @@ def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) 
         stream.time_base = Fraction(1, fps)
         for i in range(frames):
             noisy = np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255)
-            frame = av.VideoFrame.from_ndarray(noisy.astype(np.uint8), format="bgr24")
+            noisy = noisy.astype(np.uint8)
+            if edit is not None:
+                edit(i, noisy)
+            frame = av.VideoFrame.from_ndarray(noisy, format="bgr24")
             frame.pts = i
             for packet in stream.encode(frame):
                 out.mux(packet)

@@ -1,5 +1,6 @@
 // What both pages share: the video (stream.js), the latency probe, the control channel, the
-// drive mixer with keyboard and gamepad, the overlay and the STOP button. Each page adds its
+// drive mixer with keyboard and gamepad, the overlay, the STOP button, and the robot's sound
+// with the driver's Talk and Camera buttons (talk.js). Each page adds its
 // own way of driving (tvui.js: touching the video; gui.js: joystick and speed slider).
 
 import { VideoStream } from "./stream.js";
@@ -7,6 +8,7 @@ import { LatencyProbe } from "./latency.js";
 import { Overlay } from "./overlay.js";
 import { ControlClient, adoptUrlToken } from "./control.js";
 import { DriveMixer, GamepadDrive, KeyboardDrive } from "./drive.js";
+import { Talk } from "./talk.js";
 
 export function boot() {
   const params = new URLSearchParams(window.location.search);
@@ -16,15 +18,21 @@ export function boot() {
     canvas: document.getElementById("marks"),
     video,
   });
+  const viewOnly = params.get("view") === "1";
+  const control = new ControlClient({ view: viewOnly, token });
+  const bar = document.querySelector(".hud-left");
+  const talk = new Talk({ video, control, bar, viewOnly });
+  talk.addEventListener("error", (ev) => overlay.toast(ev.detail, "bad"));
   const jitter = params.has("jitter") ? Number(params.get("jitter")) : 0;
   const stream = new VideoStream(video, {
     onState: (s, detail) => overlay.connection(s, detail),
     jitterBufferMs: Number.isFinite(jitter) ? jitter : 0,
+    media: talk,
   });
+  talk.attach(stream);
   const probe = new LatencyProbe(video, { force: params.get("probe") === "1" });
   overlay.watch(stream, probe);
 
-  const control = new ControlClient({ view: params.get("view") === "1", token });
   const mixer = new DriveMixer(control);
   overlay.control(control);
   mixer.addEventListener("refused", (ev) => overlay.toast(ev.detail, "warn"));
@@ -50,7 +58,7 @@ export function boot() {
   const gamepad = new GamepadDrive(mixer, { onStop: stopNow });
   window.addEventListener("pagehide", () => mixer.halt());
 
-  const app = { stream, probe, overlay, control, mixer, keyboard, gamepad, stopNow, video };
+  const app = { stream, probe, overlay, control, mixer, keyboard, gamepad, stopNow, video, talk };
   window.telestitch = app;
   stream.start();
   probe.start();

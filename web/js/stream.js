@@ -1,6 +1,8 @@
 // The FDF video over WebRTC: offer/answer with the server, automatic reconnection, and a
 // frame counter driven by requestVideoFrameCallback. Shared by every page that shows the video.
-// Its requests carry the stored token (apiFetch): a robot may need it even to watch.
+// Its requests carry the stored token (apiFetch): a robot may need it even to watch. The
+// ``media`` option adds the page's other media to each connection (talk.js: the robot's
+// microphone, the driver's voice and camera).
 
 import { apiFetch } from "./control.js";
 
@@ -11,7 +13,11 @@ const RETRY_MS = [500, 1000, 2000, 4000];
 export class VideoStream {
   /**
    * @param {HTMLVideoElement} video
-   * @param {{onState?: (state: string, detail?: string) => void, offerUrl?: string}} options
+   * @param {{onState?: (state: string, detail?: string) => void, offerUrl?: string,
+   *   media?: {prepare: (pc: RTCPeerConnection) => void, offerFields: () => Promise<object>,
+   *            answered: (pc: RTCPeerConnection, answer: object) => void}}} options
+   *   media: adds its transceivers before each offer, its fields to the offer's body, and
+   *   hears the answer.
    */
   constructor(video, options = {}) {
     this.video = video;
@@ -19,6 +25,7 @@ export class VideoStream {
     this.offerUrl = options.offerUrl || "/api/webrtc/offer";
     // Target of the browser's jitter buffer (ms): 0 shows each frame as soon as it is decoded.
     this.jitterBufferMs = options.jitterBufferMs ?? 0;
+    this.media = options.media || null;
     this.pc = null;
     this.state = "idle";
     this.frames = 0; // frames presented (requestVideoFrameCallback)
@@ -62,6 +69,11 @@ export class VideoStream {
     this._setState("stopped");
   }
 
+  /** A new connection (e.g. the page's control connection changed: the offer names it). */
+  reconnect(reason) {
+    this._retry(reason);
+  }
+
   _close() {
     if (this.pc) {
       try { this.pc.close(); } catch (e) { /* already closed */ }
@@ -96,7 +108,11 @@ export class VideoStream {
       const pc = new RTCPeerConnection(await this._rtcConfig());
       this.pc = pc;
       pc.addTransceiver("video", { direction: "recvonly" });
+      if (this.media) this.media.prepare(pc);
       pc.ontrack = (ev) => {
+        // The robot's microphone comes in the video's stream (one msid, so the browser keeps
+        // them in sync): the element plays both.
+        if (ev.track.kind !== "video") return;
         // The operator must see now: ask for the smallest jitter buffer the browser allows.
         try {
           const ms = this.jitterBufferMs;
@@ -121,10 +137,11 @@ export class VideoStream {
       };
       await pc.setLocalDescription(await pc.createOffer());
       await waitForIce(pc, ICE_GATHER_TIMEOUT_MS);
+      const fields = this.media ? await this.media.offerFields() : {};
       const res = await apiFetch(this.offerUrl, {
         method: "POST",
         headers: { "Content-Type": "application/json" },
-        body: JSON.stringify({ sdp: pc.localDescription.sdp, type: pc.localDescription.type }),
+        body: JSON.stringify({ ...fields, sdp: pc.localDescription.sdp, type: pc.localDescription.type }),
       });
       if (!res.ok) {
         let reason = `${res.status}`;
@@ -135,6 +152,7 @@ export class VideoStream {
       if (pc !== this.pc) return;
       await pc.setRemoteDescription({ sdp: answer.sdp, type: answer.type });
       this.viewer = answer.viewer;
+      if (this.media) this.media.answered(pc, answer);
     } catch (err) {
       this._retry(String(err.message || err));
     }
