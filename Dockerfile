@@ -30,14 +30,15 @@ RUN pip install --no-cache-dir --no-deps --no-build-isolation /tmp/telestitch \
     && pip check \
     && rm -rf /tmp/telestitch
 
-# A non-root user in the video group (V4L2 devices passed with --device), owning the state
-# directory (the saved alignment model) before it becomes a volume.
-RUN useradd --system --no-log-init --uid 10001 --user-group --groups video \
+# A non-root user in the video and audio groups (V4L2 cameras and ALSA sound cards passed
+# with --device), owning the state directory (the saved alignment model) before it becomes a
+# volume.
+RUN useradd --system --no-log-init --uid 10001 --user-group --groups video,audio \
         --home-dir /var/lib/telestitch --shell /usr/sbin/nologin telestitch \
     && mkdir -p /var/lib/telestitch \
     && chown telestitch:telestitch /var/lib/telestitch
 VOLUME ["/var/lib/telestitch"]
-# Numeric, and without a group: Docker then adds the user's supplementary groups (video).
+# Numeric, and without a group: Docker then adds the user's supplementary groups (video, audio).
 USER 10001
 WORKDIR /var/lib/telestitch
 
