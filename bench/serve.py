@@ -314,6 +314,16 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         "audio_packets_per_s": round(
             (status1["audio"]["packets_out"] - status0["audio"]["packets_out"]) / wall, 1
         ),
+        # The microphone's and speaker's threads, by their own CPU clocks.
+        "audio_threads_cpu_pct": round(
+            sum(
+                status1["audio"][d]["cpu_s"] - status0["audio"][d]["cpu_s"]
+                for d in ("mic", "speaker")
+            )
+            / wall
+            * 100,
+            2,
+        ),
         "browser_frames": _browser_frames(inbound0, inbound1, wall),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
         "camera_decoding": {

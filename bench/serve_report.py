@@ -90,6 +90,11 @@ def report(r: dict[str, Any]) -> bool:
         f"  CPU                    service {r['cpu_service_pct']}% + browser "
         f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"
     )
+    if "audio_packets_per_s" in r:
+        p(
+            f"  audio                  {r['audio_packets_per_s']} Opus packets/s to the viewer; "
+            f"the microphone's thread {r['audio_threads_cpu_pct']}% of a core (its own clock)"
+        )
     _report_stages(r.get("stages"))
     _report_viewers(r.get("viewers") or [], _verdict)
     ra = r.get("realign")
@@ -197,6 +202,12 @@ def report_audio(runs: list[dict[str, Any]]) -> None:
             f"{service + browser:+.1f}% of a core, sending {loud['audio_packets_per_s']} Opus "
             f"packets/s (mic=none: {quiet['audio_packets_per_s']}); one run each, so the "
             "difference carries the runs' noise"
+        )
+        print(
+            f"{'':25s}of which the microphone's thread (capture, ducking, Opus encoding), by "
+            f"its own CPU clock: {loud['audio_threads_cpu_pct']}% of a core (mic=none: "
+            f"{quiet['audio_threads_cpu_pct']}%); the rest (RTP, SRTP, the browser's "
+            "decoding) is in the difference above"
         )
 
 

@@ -199,7 +199,9 @@ def apply_gain(samples: np.ndarray, start: float, end: float) -> np.ndarray:
 
 class DeviceState:
     """What a microphone or speaker is doing, for ``/api/status``: off, starting, live,
-    reconnecting or failed (with why), its level and its packet count."""
+    reconnecting or failed (with why), its level, its frames (one Opus packet each), and the
+    CPU time its thread has used (s: capture, ducking and encoding, or decoding's aftermath
+    and writing), measured by the thread itself, so a busy machine does not inflate it."""
 
     def __init__(self, spec: AudioSpec) -> None:
         self.spec = spec
@@ -208,6 +210,13 @@ class DeviceState:
         self.level_dbfs = SILENCE_DBFS
         self.packets = 0
         self.restarts = 0
+        self.cpu_s = 0.0
+
+    def frame(self, level_dbfs: float) -> None:
+        """One 20 ms frame handled, in the device's own thread."""
+        self.level_dbfs = level_dbfs
+        self.packets += 1
+        self.cpu_s = time.thread_time()
 
     def set(self, state: str, error: str | None = None) -> None:
         if state != self.state or error != self.error:
@@ -228,6 +237,7 @@ class DeviceState:
             "error": self.error,
             "level_dbfs": round(self.level_dbfs, 1),
             "restarts": self.restarts,
+            "cpu_s": round(self.cpu_s, 3),
         }
 
 
@@ -312,14 +322,13 @@ class Microphone(threading.Thread):
             self.ducked = target < 1.0
             samples = apply_gain(samples, gain, target)
             gain = target
-            self.device.level_dbfs = dbfs(samples)
             pts = self._pts(captured)
             frame = av.AudioFrame.from_ndarray(samples.reshape(1, -1), format="s16", layout="mono")
             frame.sample_rate = SAMPLE_RATE
             frame.pts = pts
-            for packet in encoder.encode(frame):
-                self.device.packets += 1
+            for packet in encoder.encode(frame):  # one packet per 20 ms frame
                 self.publish(MicPacket(bytes(packet), pts, captured))
+            self.device.frame(dbfs(samples))
 
     def _pts(self, captured: float) -> int:
         """The frame's pts: its capture time on the 48 kHz clock, never going back (a source
@@ -492,8 +501,7 @@ class Speaker(threading.Thread):
         # Packed (1, n * channels) or planar (channels, n): averaged to one channel either way.
         samples = raw.reshape(-1, channels) if raw.shape[0] == 1 else raw.T
         mono = samples.mean(axis=1).astype(np.int16)
-        self.device.level_dbfs = dbfs(mono)
-        self.device.packets += 1
+        self.device.frame(dbfs(mono))
         self.ducker.heard(self.device.level_dbfs)
         return mono
 

@@ -171,6 +171,7 @@ def test_file_microphone_is_encoded_once_in_real_time(tmp_path):
     pcm = np.concatenate(decoded).astype(np.float64)
     assert dominant_hz(pcm[SAMPLE_RATE // 10 :]) == pytest.approx(1234, abs=15)
     assert -15 < mic.device.level_dbfs < -10  # 0.3 of full scale: -13.5 dBFS
+    assert 0 < mic.device.cpu_s < 1.0  # its thread's own CPU time over the second
 
 
 def test_ducked_microphone_is_quieter(tmp_path):
@@ -304,12 +305,25 @@ def test_bench_prints_the_cpu_audio_adds(capsys):
 
     base = {"size": [1280, 720], "cpu_browser_pct": 40.0}
     runs = [
-        {**base, "settings": {"mic": "none"}, "cpu_service_pct": 80.0, "audio_packets_per_s": 0},
-        {**base, "settings": {"mic": "demo"}, "cpu_service_pct": 83.5, "audio_packets_per_s": 50},
+        {
+            **base,
+            "settings": {"mic": "none"},
+            "cpu_service_pct": 80.0,
+            "audio_packets_per_s": 0,
+            "audio_threads_cpu_pct": 0.0,
+        },
+        {
+            **base,
+            "settings": {"mic": "demo"},
+            "cpu_service_pct": 83.5,
+            "audio_packets_per_s": 50,
+            "audio_threads_cpu_pct": 1.25,
+        },
     ]
     report_audio(runs)
     out = capsys.readouterr().out
     assert "80.0% -> 83.5%" in out and "(+3.5)" in out and "adds +3.5% of a core" in out
+    assert "own CPU clock: 1.25% of a core" in out
 
 
 def directions(sdp: str) -> list[tuple[str, str]]:
@@ -395,3 +409,28 @@ def test_the_answer_says_what_the_server_takes(
     assert uplink["talk"] == (answered[0][1] == "sendrecv")
     if token is None:
         assert "token" in uplink["why"]
+
+
+@pytest.mark.slow
+def test_a_dead_microphone_is_a_state_and_the_video_goes_on(tmp_path, carpark_videos):
+    """The service on a sound card that does not exist: /api/status and /metrics say the
+    microphone failed and why, and the service stays healthy, stitching frames."""
+    from .harness import file_server, wait_for
+
+    server = file_server(tmp_path, carpark_videos, mic="alsa:nosuchcard").start()
+    try:
+        server.wait_healthy()
+        mic = wait_for(
+            lambda: (m := server.status()["audio"]["mic"])["state"] == "failed" and m,
+            20,
+            "the microphone to fail",
+        )
+        frames = wait_for(lambda: server.status()["stitch"]["frames"], 30, "frames")
+        wait_for(lambda: server.status()["stitch"]["frames"] > frames + 10, 10, "more frames")
+        assert server.client.get("/api/health").status_code == 200
+        metrics = server.client.get("/metrics").text
+    finally:
+        server.stop()
+    assert mic["uri"] == "alsa:nosuchcard" and mic["error"].startswith("microphone: "), mic
+    assert 'telestitch_audio_up{device="mic"} 0.0' in metrics
+    assert 'telestitch_audio_packets_total{direction="out"}' in metrics
