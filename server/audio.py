@@ -354,10 +354,12 @@ class Microphone(threading.Thread):
         """``sound`` looped without a gap, each frame when the playback clock says it is due
         and stamped with that time, as the file cameras' frames are."""
         offset = self.clock.join(FRAME_S)
+        # The start again at the end: every frame is a slice, across the loop's seam too.
+        looped = np.concatenate([sound, sound[:FRAME_SAMPLES]])
         n = 0
         while not self._stopped.is_set():
             start = (n * FRAME_SAMPLES) % sound.size
-            samples = np.take(sound, range(start, start + FRAME_SAMPLES), mode="wrap")
+            samples = looped[start : start + FRAME_SAMPLES]
             due = self.clock.origin() + offset + n * FRAME_S
             now = time.monotonic()
             if due > now:

@@ -468,10 +468,18 @@ def test_the_robot_screen_shows_the_driver(server, opened):
     wait_for(lambda: not audio(server)["face"]["camera"], 5, "the camera to be off")
 
 
-def test_space_stops_and_never_toggles_talk(server, opened):
+def test_talk_toggles_and_space_stops(server, opened):
+    """A tap (a click) on Talk toggles it, as Enter does; space, even on the focused Talk
+    button, sends STOP and leaves Talk as it was."""
     p = opened("/")
     driving(p)
     talk = p.page.get_by_role("button", name="Talk")
+    talk.click()  # a tap: talking until the next one
+    wait_for(lambda: p.js("window.telestitch.talk.talking"), 5, "a tap to turn Talk on")
+    time.sleep(0.6)  # longer than a push-to-talk hold: still on
+    assert p.js("window.telestitch.talk.talking") and talk.get_attribute("aria-pressed") == "true"
+    talk.click()
+    wait_for(lambda: not p.js("window.telestitch.talk.talking"), 5, "a tap to turn Talk off")
     talk.focus()
     stops = p.js("window.telestitch.control.sent.stop || 0")
     p.page.keyboard.press("Space")
