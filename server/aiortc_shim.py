@@ -23,6 +23,11 @@ the adaptation.
 - ``RTCRtpSender._RTCRtpSender__encoder`` (name-mangled, private): a sender's encoder, whose
   ``target_bitrate`` the browser's REMB sets; read as that viewer's estimate for the shared
   encoder.
+- ``RTCRtpSender._RTCRtpSender__rtp_time`` (name-mangled, private): when a sender sent its
+  last frame, from which its RTCP sender reports map RTP time to wall-clock time; set to that
+  frame's capture time instead (:func:`report_capture_time`), so that the browser, which
+  lines audio and video up by those reports, sees when both were captured (the video spends
+  longer between capture and sending than the sound: stitching, encoding).
 - ``aioice.ice.get_host_addresses(use_ipv4, use_ipv6)``: replaced to offer only the host
   addresses the settings name (e.g. loopback for tests and benchmarks).
 
@@ -37,6 +42,7 @@ only later, at a viewer's connection or the SFU's first frame:
 
 from __future__ import annotations
 
+import time
 from importlib import metadata
 from typing import Any
 
@@ -46,6 +52,7 @@ from aiortc.rtcrtpparameters import RTCRtpHeaderExtensionParameters
 
 SENDER_MAP = "_RTCRtpSender__rtp_header_extensions_map"
 SENDER_ENCODER = "_RTCRtpSender__encoder"
+SENDER_RTP_TIME = "_RTCRtpSender__rtp_time"
 
 
 class ShimError(RuntimeError):
@@ -85,6 +92,11 @@ def _targets() -> list[tuple[str, str, Any]]:
             "aiortc",
             f"RTCRtpSender.{SENDER_ENCODER}",
             SENDER_ENCODER in RTCRtpSender.__init__.__code__.co_names,
+        ),
+        (
+            "aiortc",
+            f"RTCRtpSender.{SENDER_RTP_TIME}",
+            SENDER_RTP_TIME in RTCRtpSender.__init__.__code__.co_names,
         ),
         (
             "aiortc",
@@ -230,6 +242,14 @@ def estimated_bitrate(sender: RTCRtpSender) -> int | None:
     """The bitrate (bit/s) the browser's last REMB gave ``sender`` (its encoder's target;
     None until it packed a first frame)."""
     return getattr(getattr(sender, SENDER_ENCODER, None), "target_bitrate", None)
+
+
+def report_capture_time(sender: RTCRtpSender | None, captured: float | None) -> None:
+    """Date ``sender``'s next RTCP sender reports from ``captured`` (s, ``time.time()``), the
+    capture time of the frame it sent last, rather than from when it sent it. Called by a
+    track as its sender asks for the next frame: the last one is then sent."""
+    if sender is not None and captured is not None:
+        setattr(sender, SENDER_RTP_TIME, captured - time.time() + time.monotonic())
 
 
 def pass_keyframe_requests() -> None:

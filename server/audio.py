@@ -45,6 +45,7 @@ import numpy as np
 from aiortc import MediaStreamTrack
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
+from . import aiortc_shim
 from .playback import PlaybackClock
 
 log = logging.getLogger(__name__)
@@ -448,17 +449,24 @@ class MicTrack(MediaStreamTrack):
         self._packets: deque[MicPacket] = deque(maxlen=TRACK_BACKLOG)
         self._ready = asyncio.Event()
         self._on_sent = on_sent
+        self.sender: Any = None  # set once its transceiver exists
+        self._sent_captured: float | None = None
 
     def put(self, packet: MicPacket) -> None:
         self._packets.append(packet)
         self._ready.set()
 
     async def recv(self) -> av.Packet:  # type: ignore[override]
+        # The last packet is sent: the sender's reports are dated from its capture, as the
+        # video's are (lip sync).
+        aiortc_shim.report_capture_time(self.sender, self._sent_captured)
         while not self._packets:
             self._ready.clear()
             await self._ready.wait()
         self._on_sent()
-        return self._packets.popleft().packet()
+        packet = self._packets.popleft()
+        self._sent_captured = packet.captured
+        return packet.packet()
 
 
 class Speaker(threading.Thread):

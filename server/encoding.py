@@ -235,6 +235,7 @@ class ViewerTrack(MediaStreamTrack):
         self.sender: RTCRtpSender | None = None
         self._chosen = asyncio.Event()
         self._last_seq: int | None = None
+        self._sent_captured: float | None = None  # the capture time of the frame sent last
         self._waiting = True  # for a keyframe: at the start and after a gap
         self.skipped = 0  # frames this viewer was too slow for
 
@@ -253,6 +254,8 @@ class ViewerTrack(MediaStreamTrack):
             self.stream.request_keyframe()
 
     async def recv(self) -> av.Packet:  # type: ignore[override]
+        # The last frame is sent: the sender's reports are dated from its capture (lip sync).
+        aiortc_shim.report_capture_time(self.sender, self._sent_captured)
         await self._chosen.wait()
         stream = self.stream
         assert stream is not None
@@ -265,6 +268,7 @@ class ViewerTrack(MediaStreamTrack):
             if encoded.keyframe:
                 self._waiting = False
             if not self._waiting:
+                self._sent_captured = encoded.frame.captured
                 return encoded.packet()
             stream.request_keyframe()
 

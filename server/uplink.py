@@ -177,6 +177,8 @@ class Uplink:
             peer.mic or "audio", direction=DIRECTIONS[(peer.mic is not None, talk)]
         )
         peer.audio.setCodecPreferences(opus_only())
+        if peer.mic is not None:
+            peer.mic.sender = peer.audio.sender
 
         @pc.on("track")
         def _track(track: MediaStreamTrack) -> None:

@@ -517,12 +517,9 @@ def beep_clip(path: Path) -> Path:
     return write_wav(path, out)
 
 
-def test_lip_sync_skew_is_measured(tmp_path, carpark, carpark_model_file):
+def test_lip_sync_skew_is_measured(tmp_path, carpark, carpark_model_file, browser):
     """The flash and the beep are at the same instant of their clips, played on one clock:
     the page's beep (heard, Web Audio) minus its flash (shown) is the skew, printed."""
-    require(CHROMIUM, "chromium")
-    from playwright.sync_api import sync_playwright
-
     ff, df = carpark
     srv = aligned_server(
         tmp_path,
@@ -534,19 +531,18 @@ def test_lip_sync_skew_is_measured(tmp_path, carpark, carpark_model_file):
     try:
         srv.wait_healthy()
         wait_for(lambda: srv.status()["output"]["mode"] == "stitched", 60, "stitched video")
-        with sync_playwright() as pw:
-            b = browser_with_fake_media(pw, write_wav(tmp_path / "quiet.wav", np.zeros(4800)))
-            try:
-                page = b.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(srv.url + "/?view=1")
-                wait_for(lambda: page.evaluate("window.telestitch.stream.frames > 30"), 60, "video")
-                page.evaluate(RECORD_JS, "received")
-                page.evaluate(FLASH_JS)
-                time.sleep(12.0)
-                heard = page.evaluate(TAKE_JS, "received")
-                shown = np.asarray(page.evaluate("window.__flashes"))
-            finally:
-                b.close()
+        context = browser.new_context(viewport={"width": 1280, "height": 800})
+        try:
+            page = context.new_page()
+            page.goto(srv.url + "/?view=1")
+            wait_for(lambda: page.evaluate("window.telestitch.stream.frames > 30"), 60, "video")
+            page.evaluate(RECORD_JS, "received")
+            page.evaluate(FLASH_JS)
+            time.sleep(12.0)
+            heard = page.evaluate(TAKE_JS, "received")
+            shown = np.asarray(page.evaluate("window.__flashes"))
+        finally:
+            context.close()
     finally:
         srv.stop()
         print(srv.log_tail(10))
