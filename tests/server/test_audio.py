@@ -434,3 +434,27 @@ def test_a_dead_microphone_is_a_state_and_the_video_goes_on(tmp_path, carpark_vi
     assert mic["uri"] == "alsa:nosuchcard" and mic["error"].startswith("microphone: "), mic
     assert 'telestitch_audio_up{device="mic"} 0.0' in metrics
     assert 'telestitch_audio_packets_total{direction="out"}' in metrics
+
+
+def test_sender_reports_are_dated_from_capture():
+    """The attribute re-dated is the one aiortc's sender reports extrapolate from: an SR made
+    after it maps the last frame's RTP time to its capture time (s), not to its sending."""
+    import asyncio
+    import inspect
+
+    from aiortc import RTCPeerConnection, rtcrtpsender
+
+    from server import aiortc_shim
+
+    async def run() -> float:
+        pc = RTCPeerConnection()
+        sender = pc.addTransceiver("audio", direction="sendonly").sender
+        captured = time.time() - 0.080  # 80 ms before now
+        aiortc_shim.report_capture_time(sender, captured)
+        since = time.monotonic() - getattr(sender, aiortc_shim.SENDER_RTP_TIME)
+        await pc.close()
+        return since
+
+    assert asyncio.run(run()) == pytest.approx(0.080, abs=0.01)
+    report = inspect.getsource(rtcrtpsender.RTCRtpSender._run_rtcp)
+    assert "elapsed = time.monotonic() - self.__rtp_time" in report
