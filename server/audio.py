@@ -301,6 +301,9 @@ class Microphone(threading.Thread):
         self.publish = publish
         self.device = DeviceState(spec)
         self.ducked = False
+        #: Whether any page gets the microphone: without one it is captured (a device must be
+        #: read, the level shown) but not encoded.
+        self.listened = True
         self._stopped = threading.Event()
         self._t0: float | None = None  # capture time of pts 0
         self._last_pts = -FRAME_SAMPLES
@@ -324,11 +327,14 @@ class Microphone(threading.Thread):
             samples = apply_gain(samples, gain, target)
             gain = target
             pts = self._pts(captured)
-            frame = av.AudioFrame.from_ndarray(samples.reshape(1, -1), format="s16", layout="mono")
-            frame.sample_rate = SAMPLE_RATE
-            frame.pts = pts
-            for packet in encoder.encode(frame):  # one packet per 20 ms frame
-                self.publish(MicPacket(bytes(packet), pts, captured))
+            if self.listened:
+                frame = av.AudioFrame.from_ndarray(
+                    samples.reshape(1, -1), format="s16", layout="mono"
+                )
+                frame.sample_rate = SAMPLE_RATE
+                frame.pts = pts
+                for packet in encoder.encode(frame):  # one packet per 20 ms frame
+                    self.publish(MicPacket(bytes(packet), pts, captured))
             self.device.frame(dbfs(samples))
 
     def _pts(self, captured: float) -> int:
@@ -629,6 +635,7 @@ class Audio:
         self.packets_refused = 0
         self.loop: Any = None
         self.mic = Microphone(mic, clock, self.ducker, self._from_mic)
+        self.mic.listened = False  # until a page gets it
         self.speaker = Speaker(speaker, self.ducker)
 
     def _threads(self) -> list[Microphone | Speaker]:
@@ -666,11 +673,13 @@ class Audio:
             return None
         track = MicTrack(self._sent)
         self.tracks.add(track)
+        self.mic.listened = True
         return track
 
     def forget(self, track: MicTrack | None) -> None:
         if track is not None:
             self.tracks.discard(track)
+            self.mic.listened = bool(self.tracks)
             track.stop()
 
     @property

@@ -458,3 +458,13 @@ def test_sender_reports_are_dated_from_capture():
     assert asyncio.run(run()) == pytest.approx(0.080, abs=0.01)
     report = inspect.getsource(rtcrtpsender.RTCRtpSender._run_rtcp)
     assert "elapsed = time.monotonic() - self.__rtp_time" in report
+
+
+def test_a_microphone_nobody_gets_is_not_encoded(tmp_path):
+    """Without a page to send to, the microphone is still captured (its level is shown) but
+    nothing is encoded."""
+    path = write_wav(tmp_path / "tone.wav", tone(500, 0.5))
+    mic = Microphone(AudioSpec("file", str(path)), PlaybackClock(), Ducker(15, -45), print)
+    mic.listened = False
+    assert collect(mic, 0.3) == []
+    assert mic.device.packets >= 10 and mic.device.level_dbfs > -20
