@@ -195,19 +195,25 @@ class Uplink:
         return peer
 
     def settle(self, pc: RTCPeerConnection, peer: Peer) -> dict[str, Any]:
-        """After the offer is applied, before the answer: the page's camera sections are
-        received from a page that may send, and inactive otherwise. What the answer tells
-        the page: whether it may talk and send its camera, and why not."""
+        """After the offer is applied, before the answer: the page's camera section (its
+        first video section past the FDF video's) is received from a page that may send;
+        every other section the offer added, and the camera of a page that may not send, is
+        answered inactive. What the answer tells the page: whether it may talk and send its
+        camera, and why not."""
         if peer.audio is not None and peer.audio.mid is None:  # the offer has no audio
             self.audio.forget(peer.mic)
             peer.mic = None
         may = peer.client is not None
+        camera = False
         for transceiver in pc.getTransceivers():
-            if transceiver.kind == "video" and transceiver.sender.track is None:
-                transceiver.direction = "recvonly" if may else "inactive"
+            if transceiver.sender.track is not None or transceiver is peer.audio:
+                continue  # ours: the FDF video, the microphone
+            taken = may and transceiver.kind == "video" and not camera
+            transceiver.direction = "recvonly" if taken else "inactive"
+            camera |= taken
         talk = may and self.audio.can_play
         why = peer.why_not or (None if talk else "this robot has no speaker (TELESTITCH_SPEAKER)")
-        return {"talk": talk, "camera": may, "why": why}
+        return {"talk": talk, "camera": camera, "why": why}
 
     # -- while connected
     def may_send(self, peer: Peer) -> bool:

@@ -336,8 +336,9 @@ def directions(sdp: str) -> list[tuple[str, str]]:
     return out
 
 
-async def page_offer(audio: str, camera: bool) -> str:
-    """A browser-like offer made by aiortc: the FDF video, audio ``audio``, a camera."""
+async def page_offer(audio: str, camera: bool, extra: bool = False) -> str:
+    """A browser-like offer made by aiortc: the FDF video, audio ``audio``, a camera; with
+    ``extra``, one more audio and video section offered to send (a hostile page's)."""
     from aiortc import RTCPeerConnection
 
     pc = RTCPeerConnection()
@@ -345,15 +346,38 @@ async def page_offer(audio: str, camera: bool) -> str:
     pc.addTransceiver("audio", direction=audio)
     if camera:
         pc.addTransceiver("video", direction="sendonly")
+    if extra:
+        pc.addTransceiver("audio", direction="sendonly")
+        pc.addTransceiver("video", direction="sendonly")
     await pc.setLocalDescription(await pc.createOffer())
     sdp = pc.localDescription.sdp
     await pc.close()
     return sdp
 
 
+EXTRA = [("audio", "inactive"), ("video", "inactive")]
+
+
 @pytest.mark.parametrize(
     ("mic", "speaker", "token", "audio", "camera", "answered"),
     [
+        # More sections than a page has: the extra ones are refused, with the token or not.
+        (
+            "demo",
+            "file",
+            "s3cret",
+            "sendrecv",
+            True,
+            [("audio", "sendrecv"), ("video", "recvonly"), *EXTRA],
+        ),
+        (
+            "demo",
+            "file",
+            None,
+            "sendrecv",
+            True,
+            [("audio", "sendonly"), ("video", "inactive"), *EXTRA],
+        ),
         # A page with the token, naming its control connection: its voice and camera taken.
         (
             "demo",
@@ -397,9 +421,8 @@ def test_the_answer_says_what_the_server_takes(
         page = hub.connect("s3cret", "127.0.0.1")
         request = UplinkRequest(client=page.id, token=token)
         try:
-            answer = await server.answer(
-                await page_offer(audio, camera), "offer", "127.0.0.1", request
-            )
+            offer = await page_offer(audio, camera, extra=len(answered) > 2)
+            answer = await server.answer(offer, "offer", "127.0.0.1", request)
         finally:
             await server.close()
         return answer["sdp"], answer["uplink"]
