@@ -90,6 +90,11 @@ def report(r: dict[str, Any]) -> bool:
         f"  CPU                    service {r['cpu_service_pct']}% + browser "
         f"{r['cpu_browser_pct']}% of one core = {r['cpu_share_pct']}% of the machine"
     )
+    if "audio_packets_per_s" in r:
+        p(
+            f"  audio                  {r['audio_packets_per_s']} Opus packets/s to the viewer; "
+            f"the microphone's thread {r['audio_threads_cpu_pct']}% of a core (its own clock)"
+        )
     _report_stages(r.get("stages"))
     _report_viewers(r.get("viewers") or [], _verdict)
     ra = r.get("realign")
@@ -175,6 +180,35 @@ def _report_stages(stages: dict[str, Any] | None) -> None:
         else:
             parts += [f"{stage} {part} {_ms(v)}" for part, v in value.items()]
     print(f"  stages ms p50/p95      {', '.join(parts)}")
+
+
+def report_audio(runs: list[dict[str, Any]]) -> None:
+    """``--audio``: each size's run with the microphone off beside its run with it on, and
+    the CPU (% of one core) that the audio adds to the service and to the browser."""
+    for quiet in (r for r in runs if r["settings"].get("mic") == "none"):
+        loud = next(
+            (r for r in runs if r["size"] == quiet["size"] and r["settings"].get("mic") == "demo"),
+            None,
+        )
+        if loud is None:
+            continue
+        service = loud["cpu_service_pct"] - quiet["cpu_service_pct"]
+        browser = loud["cpu_browser_pct"] - quiet["cpu_browser_pct"]
+        print(
+            f"\nbench serve: audio at {quiet['size'][0]}x{quiet['size'][1]}: service "
+            f"{quiet['cpu_service_pct']}% -> {loud['cpu_service_pct']}% of a core "
+            f"({service:+.1f}), browser {quiet['cpu_browser_pct']}% -> "
+            f"{loud['cpu_browser_pct']}% ({browser:+.1f}): the robot's microphone adds "
+            f"{service + browser:+.1f}% of a core, sending {loud['audio_packets_per_s']} Opus "
+            f"packets/s (mic=none: {quiet['audio_packets_per_s']}); one run each, so the "
+            "difference carries the runs' noise"
+        )
+        print(
+            f"{'':25s}of which the microphone's thread (capture, ducking, Opus encoding), by "
+            f"its own CPU clock: {loud['audio_threads_cpu_pct']}% of a core (mic=none: "
+            f"{quiet['audio_threads_cpu_pct']}%); the rest (RTP, SRTP, the browser's "
+            "decoding) is in the difference above"
+        )
 
 
 def compare_sizes(runs: list[dict[str, Any]]) -> bool:

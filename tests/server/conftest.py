@@ -3,6 +3,7 @@ model of the carpark pair, JPEG frames for the RTSP servers."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -41,15 +42,28 @@ def write_frames(
     return path
 
 
-def write_video(path: Path, image: np.ndarray, frames: int = 30, fps: int = 30) -> Path:
-    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ)."""
+def write_video(
+    path: Path,
+    image: np.ndarray,
+    frames: int = 30,
+    fps: int = 30,
+    edit: Callable[[int, np.ndarray], None] | None = None,
+) -> Path:
+    """``image`` repeated ``frames`` times as an H.264 MP4 (a little noise, so frames differ);
+    ``edit(i, frame)`` may draw into frame ``i`` first."""
     rng = np.random.default_rng(0)
-    noisy = (
-        np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255).astype(np.uint8)
-        for _ in range(frames)
-    )
+
+    def noisy():
+        for i in range(frames):
+            frame = np.clip(image.astype(np.int16) + rng.integers(-2, 3, image.shape), 0, 255)
+            frame = frame.astype(np.uint8)
+            if edit is not None:
+                edit(i, frame)
+            yield frame
+
     size = (image.shape[1], image.shape[0])
-    return write_frames(path, noisy, size, fps=fps, options={"preset": "ultrafast", "crf": "18"})
+    options = {"preset": "ultrafast", "crf": "18"}
+    return write_frames(path, noisy(), size, fps=fps, options=options)
 
 
 @pytest.fixture(scope="session")
