@@ -180,7 +180,7 @@ class Settings(BaseSettings):
         description="Only offer these local addresses as ICE host candidates (empty: all "
         "interfaces but loopback; 127.0.0.1 for a browser on the same machine)",
     )
-    # Remote operators (TURN), TLS and an SFU (issue 16)
+    # Remote operators (TURN), TLS and an SFU
     ice_transport_policy: Literal["all", "relay"] = Field(
         "all",
         description="ICE candidates used, by the service and the pages alike: all, or relay "
@@ -220,7 +220,7 @@ class Settings(BaseSettings):
         96, ge=96, le=127, description="RTP payload type of the SFU stream (the mountpoint's)"
     )
 
-    # Audio, and the operator's face on the robot (issue 17)
+    # Audio, and the operator's face on the robot
     mic: str = Field(
         "demo",
         description="The robot's microphone, sent as Opus to every page: none, demo (a short "

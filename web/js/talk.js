@@ -1,4 +1,4 @@
-// The page's audio and camera (issue 17), on the video's own peer connection (stream.js's
+// The page's audio and camera, on the video's own peer connection (stream.js's
 // ``media``):
 // - every page receives the robot's microphone; it starts muted (browsers block autoplay
 //   with sound) and the Unmute button turns it on;
