@@ -210,6 +210,7 @@ class Service:
             "viewers": self.webrtc.connected,
             "peers": len(self.webrtc.viewers),  # connected or still connecting
             "encoders": self.webrtc.encoders(),  # viewers per codec, each codec encoded once
+            "sfu": None if self.webrtc.sfu is None else self.webrtc.sfu.status(),
             "robot": self.teleop.hub.robot_status(),
             "control": {**self.teleop.hub.status(), "ground_error": self.teleop.ground_error},
             "model": a["model"],

@@ -216,6 +216,7 @@ fdf: {{
   audio = false
   video = true
   videoport = {self.video_port}
+  videortcpport = {self.video_port + 1}
   videoiface = "127.0.0.1"
   videopt = {payload_type}
   videocodec = "{codec}"

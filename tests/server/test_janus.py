@@ -50,12 +50,14 @@ def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
         wait_for(lambda: server.status()["model"], 120, "the demo's initial alignment", 0.5)
         with chromium() as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
+            asked_before = server.status()["sfu"]["keyframe_requests"]
             page.goto(f"{server.url}/janus.html?janus={janus.api}&id=1")
             wait_for(
                 lambda: page.evaluate("window.telestitch.stream.frames") > 30,
                 60,
                 "frames through Janus",
             )
+            asked = server.status()["sfu"]["keyframe_requests"] - asked_before
             time.sleep(2.0)  # warm-up
             since = page.evaluate("performance.timeOrigin + performance.now()")
             seq0, t0 = server.status()["output"]["seq"], time.monotonic()
@@ -74,7 +76,8 @@ def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
     print(
         f"through Janus: {fps:.1f} fps over {seen['span']:.1f} s, video {size}; "
         f"capture-to-display latency p50 {seen['p50']} ms, p95 {seen['p95']} ms "
-        f"({seen['probed']} frames probed); the service stitched {produced:.1f} fps"
+        f"({seen['probed']} frames probed); the service stitched {produced:.1f} fps; Janus "
+        f"asked for {asked} keyframes"
     )
     # The robot sends one stream (the SFU is its encoder's only viewer), Janus serves the page.
     assert status["encoders"] == {"VP8": 1} and status["peers"] == 0, status["encoders"]
@@ -84,4 +87,7 @@ def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
     # this 2-core host the service, Janus and Chromium share the cores, so a bound on it
     # would measure the host.
     assert fps >= 0.5 * produced, (seen, produced)
+    # Janus asked the robot for a keyframe for its new viewer (RTCP PLI or FIR to the source
+    # that sends it sender reports), rather than leaving it to wait for the periodic one.
+    assert asked >= 1, status["sfu"]
     assert seen["probed"] > 0 and seen["p95"] > 0
