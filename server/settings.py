@@ -8,10 +8,7 @@ the environment variable that sets it.
 
 from __future__ import annotations
 
-import json
 import os
-import tomllib
-from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,16 +21,12 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from .camera_uri import CameraSpec, parse_camera_uri
+from .config_file import ConfigFileSource, SettingsError, config_data, read_config_file
 
 ENV_PREFIX = "TELESTITCH_"
-
-
-class SettingsError(ValueError):
-    """A setting is wrong; the message names it."""
 
 
 class IceServer(BaseModel):
@@ -52,20 +45,6 @@ class IceServer(BaseModel):
             if not url.startswith(("stun:", "stuns:", "turn:", "turns:")):
                 raise ValueError(f"ICE server URL {url!r} must start with stun:, turn: or turns:")
         return value
-
-
-_config_data: ContextVar[dict[str, Any] | None] = ContextVar("telestitch_config", default=None)
-
-
-class _ConfigFileSource(PydanticBaseSettingsSource):
-    """The settings read from the config file given to :func:`load_settings`."""
-
-    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
-        data = _config_data.get() or {}
-        return data.get(field_name), field_name, False
-
-    def __call__(self) -> dict[str, Any]:
-        return dict(_config_data.get() or {})
 
 
 class Settings(BaseSettings):
@@ -401,7 +380,7 @@ class Settings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        return (init_settings, env_settings, _ConfigFileSource(settings_cls))
+        return (init_settings, env_settings, ConfigFileSource(settings_cls))
 
     @field_validator("turn_urls")
     @classmethod
@@ -431,28 +410,6 @@ class Settings(BaseSettings):
         return self
 
 
-def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The settings in a TOML (``.toml``) or JSON file; SettingsError if unreadable. A TOML
-    file may keep them at top level or under a ``[telestitch]`` table."""
-    path = Path(path).expanduser()
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SettingsError(f"cannot read config file {path}: {exc.strerror or exc}") from None
-    try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            data = tomllib.loads(text)
-    except (ValueError, tomllib.TOMLDecodeError) as exc:
-        raise SettingsError(f"config file {path} is not valid: {exc}") from None
-    if isinstance(data, dict) and isinstance(data.get("telestitch"), dict) and len(data) == 1:
-        data = data["telestitch"]
-    if not isinstance(data, dict):
-        raise SettingsError(f"config file {path} must hold a table of settings")
-    return data
-
-
 def _describe(error: dict[str, Any], from_file: set[str]) -> str:
     loc = [str(p) for p in error.get("loc", ())]
     msg = str(error.get("msg", "invalid")).removeprefix("Value error, ")
@@ -474,11 +431,11 @@ def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Se
     config_file = config_file or os.environ.get(f"{ENV_PREFIX}CONFIG") or None
     data = read_config_file(config_file) if config_file else {}
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    token = _config_data.set(data)
+    token = config_data.set(data)
     try:
         return Settings(**overrides)
     except ValidationError as exc:
         lines = [_describe(e, set(data) - set(overrides)) for e in exc.errors()]
         raise SettingsError("; ".join(lines)) from None
     finally:
-        _config_data.reset(token)
+        config_data.reset(token)
