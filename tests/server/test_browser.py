@@ -111,9 +111,12 @@ def test_h264_plays_too(tmp_path, carpark_videos):
         codec = page.evaluate(
             """async () => {
                 const stats = await window.telestitch.stream.pc.getStats();
-                let mime = null;
-                stats.forEach((r) => { if (r.type === 'codec') mime = r.mimeType; });
-                return mime;
+                // The received video's codec (the page may send audio and a camera too).
+                let codecId = null;
+                stats.forEach((r) => {
+                    if (r.type === 'inbound-rtp' && r.kind === 'video') codecId = r.codecId;
+                });
+                return codecId === null ? null : stats.get(codecId).mimeType;
             }"""
         )
     assert codec == "video/H264"
