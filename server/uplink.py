@@ -194,7 +194,7 @@ class Uplink:
 
         return peer
 
-    def settle(self, pc: RTCPeerConnection, peer: Peer) -> dict[str, Any]:
+    async def settle(self, pc: RTCPeerConnection, peer: Peer) -> dict[str, Any]:
         """After the offer is applied, before the answer: the page's camera section (its
         first video section past the FDF video's) is received from a page that may send;
         every other section the offer added, and the camera of a page that may not send, is
@@ -203,16 +203,28 @@ class Uplink:
         if peer.audio is not None and peer.audio.mid is None:  # the offer has no audio
             self.audio.forget(peer.mic)
             peer.mic = None
+            # Stopped, it is left out of the answer (aiortc cannot answer a transceiver that
+            # no section of the offer matched: a video-only client would be refused).
+            await peer.audio.stop()
+            peer.audio = None
         may = peer.client is not None
         camera = False
         for transceiver in pc.getTransceivers():
-            if transceiver.sender.track is not None or transceiver is peer.audio:
-                continue  # ours: the FDF video, the microphone
+            if transceiver.stopped or transceiver.sender.track is not None:
+                continue  # ours: the FDF video, the microphone (or none: no audio offered)
+            if transceiver is peer.audio:
+                continue
             taken = may and transceiver.kind == "video" and not camera
             transceiver.direction = "recvonly" if taken else "inactive"
             camera |= taken
-        talk = may and self.audio.can_play
-        why = peer.why_not or (None if talk else "this robot has no speaker (TELESTITCH_SPEAKER)")
+        talk = may and self.audio.can_play and peer.audio is not None
+        why = peer.why_not or (
+            None
+            if talk
+            else "the offer has no audio section"
+            if may and self.audio.can_play
+            else "this robot has no speaker (TELESTITCH_SPEAKER)"
+        )
         return {"talk": talk, "camera": camera, "why": why}
 
     # -- while connected

@@ -285,7 +285,7 @@ class WebRTCServer:
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type="offer"))
             if transceiver.mid is None:
                 raise OfferError("the offer has no video section")
-            sends = self.uplink.settle(pc, peer) if self.uplink and peer else None
+            sends = await self.uplink.settle(pc, peer) if self.uplink and peer else None
             answer = await pc.createAnswer()
             await pc.setLocalDescription(answer)
             if not face:

@@ -336,14 +336,16 @@ def directions(sdp: str) -> list[tuple[str, str]]:
     return out
 
 
-async def page_offer(audio: str, camera: bool, extra: bool = False) -> str:
-    """A browser-like offer made by aiortc: the FDF video, audio ``audio``, a camera; with
-    ``extra``, one more audio and video section offered to send (a hostile page's)."""
+async def page_offer(audio: str | None, camera: bool, extra: bool = False) -> str:
+    """A browser-like offer made by aiortc: the FDF video, audio ``audio`` (None: no audio
+    section), a camera; with ``extra``, one more audio and video section offered to send (a
+    hostile page's)."""
     from aiortc import RTCPeerConnection
 
     pc = RTCPeerConnection()
     pc.addTransceiver("video", direction="recvonly")
-    pc.addTransceiver("audio", direction=audio)
+    if audio is not None:
+        pc.addTransceiver("audio", direction=audio)
     if camera:
         pc.addTransceiver("video", direction="sendonly")
     if extra:
@@ -401,6 +403,8 @@ EXTRA = [("audio", "inactive"), ("video", "inactive")]
         ),
         # A view-only page offers to receive only.
         ("demo", "file", None, "recvonly", False, [("audio", "sendonly")]),
+        # A client that offers video only (no audio section) still gets the video.
+        ("demo", "file", "s3cret", None, False, []),
     ],
 )
 def test_the_answer_says_what_the_server_takes(
@@ -428,8 +432,9 @@ def test_the_answer_says_what_the_server_takes(
         return answer["sdp"], answer["uplink"]
 
     sdp, uplink = asyncio.run(run())
+    assert directions(sdp)[0] == ("video", "sendonly")
     assert directions(sdp)[1:] == answered
-    assert uplink["talk"] == (answered[0][1] == "sendrecv")
+    assert uplink["talk"] == (bool(answered) and answered[0][1] == "sendrecv")
     if token is None:
         assert "token" in uplink["why"]
 
