@@ -53,10 +53,16 @@ class EncodedFrame:
 
     def packet(self) -> av.Packet:
         """A packet of its own for one sender (which sets nothing on it but reads it)."""
-        packet = av.Packet(self.data)
-        packet.pts = self.pts
-        packet.time_base = TIME_BASE
-        return packet
+        return sender_packet(self.data, self.pts, TIME_BASE)
+
+
+def sender_packet(data: bytes, pts: int, time_base: fractions.Fraction) -> av.Packet:
+    """An ``av.Packet`` of ``data`` at ``pts`` (in ``time_base``) for one sender: each sender
+    gets a packet of its own, though every viewer is sent the same encoded bytes."""
+    packet = av.Packet(data)
+    packet.pts = pts
+    packet.time_base = time_base
+    return packet
 
 
 def _is_vp8_keyframe(data: bytes) -> bool:

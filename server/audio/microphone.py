@@ -17,6 +17,7 @@ import numpy as np
 from aiortc import MediaStreamTrack
 
 from .. import aiortc_shim
+from ..encoding import sender_packet
 from ..playback import PlaybackClock
 from .devices import DeviceState, open_device, opus_encoder, retrying
 from .sound import (
@@ -48,10 +49,7 @@ class MicPacket:
 
     def packet(self) -> av.Packet:
         """An ``av.Packet`` of its own for one sender."""
-        packet = av.Packet(self.data)
-        packet.pts = self.pts
-        packet.time_base = TIME_BASE
-        return packet
+        return sender_packet(self.data, self.pts, TIME_BASE)
 
 
 class Microphone(threading.Thread):
