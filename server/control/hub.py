@@ -330,6 +330,8 @@ class ControlHub:
         ``last_stop`` when the robot was moving."""
         if self.driver.speeds != (0.0, 0.0) or self.goal:
             self.last_stop = {"why": why, "at": time.time()}
+        if self.goal is not None:
+            self.goal_result = f"stopped: {why}"  # the goal was not reached, and why
         self.goal = None
         self._drive = (0.0, 0.0)
         self._command = (0.0, 0.0)

@@ -146,6 +146,7 @@ def test_silence_and_a_closed_socket_stop_the_robot():
     assert hub.goal is not None and hub.driver.speeds != (0.0, 0.0)
     hub._step(heard + 0.31)
     assert hub.goal is None and hub.driver.speeds == (0.0, 0.0)
+    assert hub.goal_result == "stopped: silence"  # not reached, and why
     hub._tick = time.monotonic() - 0.05  # the step above was given a time ahead of now
     send(hub, c, type="drive", linear=0.2, angular=0.0)
     assert hub.driver.speeds != (0.0, 0.0)

@@ -261,10 +261,12 @@ def test_tap_to_go_reaches_the_floor_point(server, opened):
     assert painted > 200, f"nothing drawn on the overlay canvas ({painted} px)"
     o.page.screenshot(path=str(SHOTS / "tvui_tablet_tap_to_go.png"))
     r = wait_for(
-        lambda: (s := robot(server))["goal_result"] == "reached" and not s["goal"] and s,
+        lambda: (s := robot(server))["goal_result"] is not None and not s["goal"] and s,
         20,
-        "the robot to reach the tapped point",
+        "the robot to end the tap-to-go goal",
     )
+    # Reached, not stopped on the way (that says why: "stopped: silence", "stopped: blind"...).
+    assert r["goal_result"] == "reached", (r["goal_result"], r["last_stop"])
     pose = np.array([r["pose"]["x"], r["pose"]["y"]])
     miss = float(np.linalg.norm(pose - expected))
     travelled = float(np.linalg.norm(pose - [x0, y0]))
