@@ -117,19 +117,19 @@ class SfuPublisher:
 
     def _packets(self, payloads: list[bytes], timestamp: int) -> list[bytes]:
         out = []
+        self._last_timestamp = (timestamp + self._timestamp_offset) & 0xFFFFFFFF
         for i, payload in enumerate(payloads):
             packet = RtpPacket(
                 payload_type=self.payload_type,
                 marker=int(i == len(payloads) - 1),  # the frame's last packet
                 sequence_number=self._sequence,
-                timestamp=(timestamp + self._timestamp_offset) & 0xFFFFFFFF,
+                timestamp=self._last_timestamp,
                 ssrc=self.ssrc,
                 payload=payload,
             )
             self._sequence = (self._sequence + 1) & 0xFFFF
             out.append(packet.serialize())
             self.octets += len(payload)
-        self._last_timestamp = (timestamp + self._timestamp_offset) & 0xFFFFFFFF
         return out
 
     def _sender_report(self) -> bytes:

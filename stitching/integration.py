@@ -272,17 +272,16 @@ def untangled(
     keep: np.ndarray,
     iterations: int = 200,
     floor_share: float = 0.25,
-    reach: int = 0,
 ) -> np.ndarray:
     """``vertices`` (rows, cols, 2) with every fold removed where possible.
 
     Where the warp hands over from following FF to the far-field similarity, the blend of
     two maps can turn the mesh over on itself (det J <= 0): a crease of doubled pixels. Each
     vertex of a triangle whose signed area is under ``floor_share`` of the median (0: only
-    the folded ones), and those within ``reach`` vertices of it, is moved to the mean of
-    its 4 neighbours (Jacobi steps of Laplacian smoothing, which opens a fold), except the
-    vertices in ``keep`` (rows, cols) bool (the overlap, where correspondences fix the
-    map), until no such triangle is left or ``iterations`` steps are done.
+    the folded ones) is moved to the mean of its 4 neighbours (Jacobi steps of Laplacian
+    smoothing, which opens a fold), except the vertices in ``keep`` (rows, cols) bool (the
+    overlap, where correspondences fix the map), until no such triangle is left or
+    ``iterations`` steps are done.
     """
     v = vertices.copy()
     rows, cols = v.shape[:2]
@@ -303,9 +302,6 @@ def untangled(
         bad[:-1, 1:] |= lower | upper
         bad[1:, :-1] |= lower | upper
         bad[1:, 1:] |= upper
-        if reach:
-            size = 2 * reach + 1
-            bad = cv2.dilate(bad.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
         bad &= ~keep & finite
         bad[[0, -1], :] = False
         bad[:, [0, -1]] = False
