@@ -47,6 +47,10 @@ FAMILIES = ("radial", "angular", "division")
 
 #: Huber threshold of the robust fit (FF px).
 HUBER_PX = 3.0
+#: Which stage of :func:`_project` each parameter enters first.
+_STAGE = np.array(["df"] * 5 + ["between"] * 8 + ["ff"] * 9)
+#: LM stops once a step lowers the cost by less than this share of it.
+CONVERGED = 1e-6
 #: Finite-difference steps of the numerical Jacobian: pixels for focal lengths and centres.
 _STEPS = np.full(N_PARAMS, 1e-4)
 _STEPS[[F_D, CX_D, CY_D, F_F, CX_F, CY_F]] = 0.05
@@ -97,7 +101,8 @@ def _growth_limit(coef: np.ndarray, top: float) -> np.ndarray:
     0.05 (``top`` where it never does): past it the polynomial folds back, so the model maps
     nothing there. ``coef``: (K, 3)."""
     x = np.linspace(0.0, top, 256)
-    slope = 1 + 3 * coef[:, :1] * x**2 + 5 * coef[:, 1:2] * x**4 + 7 * coef[:, 2:3] * x**6
+    # The slope at each x is one product with the (3, 256) powers [3 x^2, 5 x^4, 7 x^6].
+    slope = 1 + coef @ (np.array([[3.0], [5.0], [7.0]]) * x ** np.array([[2], [4], [6]]))
     flat = slope <= 0.05
     return np.where(flat.any(axis=1), x[np.argmax(flat, axis=1)], top)
 
@@ -105,20 +110,35 @@ def _growth_limit(coef: np.ndarray, top: float) -> np.ndarray:
 def df_rays(P: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(K, N, 3) unit rays of (N, 2) DF pixels under K parameter sets, and (K, N) rho."""
     d = (points[None] - P[:, None, CX_D : CY_D + 1]) / P[:, None, F_D, None]
-    rho = np.linalg.norm(d, axis=2)
+    rho = np.hypot(d[..., 0], d[..., 1])
     theta = rho * (1 + P[:, C1, None] * rho**2 + P[:, C2, None] * rho**4)
     s = np.sin(theta) / np.maximum(rho, 1e-12)
     return np.concatenate([d * s[..., None], np.cos(theta)[..., None]], axis=2), rho
 
 
-def _project(params: np.ndarray, points: np.ndarray, family: str) -> np.ndarray:
-    """(K, N_PARAMS) parameter sets, (N, 2) DF pixels -> (K, N, 2) FF pixels (NaN: no image)."""
-    P = params
-    ray, rho = df_rays(P, points)
+def _between(P: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """(K, N, 3) the DF rays in FF's frame: v = M ray, M = R + t q^T."""
     q = np.concatenate([P[:, PLANE_Q], np.ones((len(P), 1))], axis=1)
     M = _rodrigues(P[:, ROT]) + P[:, PLANE_T, None] * q[:, None, :]
-    v = np.einsum("kij,knj->kni", M, ray)
-    rxy = np.linalg.norm(v[..., :2], axis=2)
+    return ray @ M.transpose(0, 2, 1)
+
+
+def _project(
+    params: np.ndarray,
+    points: np.ndarray,
+    family: str,
+    rays: tuple[np.ndarray, np.ndarray] | None = None,
+    v: np.ndarray | None = None,
+) -> np.ndarray:
+    """(K, N_PARAMS) parameter sets, (N, 2) DF pixels -> (K, N, 2) FF pixels (NaN: no image).
+
+    ``rays`` (:func:`df_rays`) and ``v`` (:func:`_between`), each of one parameter set, may
+    be given when every set shares the parameters they depend on: the Jacobian's probes of
+    the rotation, plane and FF parameters reuse them."""
+    P = params
+    ray, rho = df_rays(P, points) if rays is None else rays
+    v = _between(P, ray) if v is None else v
+    rxy = np.hypot(v[..., 0], v[..., 1])
     b = P[:, RADIAL]
     with np.errstate(invalid="ignore", divide="ignore"):
         if family == "angular":
@@ -171,14 +191,37 @@ class _Objective:
         """(K, 2N) reprojection residuals of K parameter sets (1000 px where unmapped)."""
         return _residuals(params, self.df_pts, self.ff_pts, self.family)
 
+    def jacobian(self, p: np.ndarray, r: np.ndarray, free: np.ndarray, steps) -> np.ndarray:
+        """(2N, len(free)) forward differences of the residuals at ``p`` (residuals ``r``):
+        probes of the parameters after DF's reuse DF's rays, and those of FF's lens the
+        rays in FF's frame too (the stages of :func:`_project` they leave unchanged)."""
+        rays = df_rays(p[None], self.df_pts)
+        cached = {
+            "df": {},
+            "between": {"rays": rays},
+            "ff": {"rays": rays, "v": _between(p[None], rays[0])},
+        }
+        J = np.empty((len(r), len(free)))
+        for stage, reuse in cached.items():
+            cols = np.flatnonzero(_STAGE[free] == stage)
+            if len(cols) == 0:
+                continue
+            probes = np.repeat(p[None], len(cols), axis=0)
+            probes[np.arange(len(cols)), free[cols]] += steps[cols]
+            moved = _project(probes, self.df_pts, self.family, **reuse) - self.ff_pts
+            moved = np.nan_to_num(moved.reshape(len(cols), -1), nan=1e3)
+            J[:, cols] = ((moved - r) / steps[cols, None]).T
+        return J
+
     def cost(self, r: np.ndarray, params: np.ndarray) -> float:
         a = np.abs(r)
         huber = np.where(a <= HUBER_PX, a * a, 2 * HUBER_PX * a - HUBER_PX**2).sum()
         return float(huber + (self.weight * (params - self.reference) ** 2).sum())
 
     def refine(self, p: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
-        """Levenberg-Marquardt (IRLS weights for Huber) from ``p``: (params, RMS px of the
-        residuals, each capped at 50 px)."""
+        """Levenberg-Marquardt (IRLS weights for Huber) from ``p``, at most ``iterations``
+        steps, fewer once a step lowers the cost by under CONVERGED of it: (params, RMS px
+        of the residuals, each capped at 50 px)."""
         lam = 1e-3
         free = np.flatnonzero(self.free)
         steps = _STEPS[free]
@@ -187,9 +230,7 @@ class _Objective:
         c = self.cost(r, p)
         for _ in range(iterations):
             w = np.minimum(1.0, HUBER_PX / np.maximum(np.abs(r), 1e-9))
-            probes = np.repeat(p[None], len(free), axis=0)
-            probes[np.arange(len(free)), free] += steps
-            J = ((self.residuals(probes) - r) / steps[:, None]).T
+            J = self.jacobian(p, r, free, steps)
             JW = J * w[:, None]
             A = JW.T @ J + np.diag(weight)
             g = JW.T @ r + weight * (p - self.reference)[free]
@@ -199,10 +240,13 @@ class _Objective:
                 candidate = self.residuals(candidate_p[None])[0]
                 cost = self.cost(candidate, candidate_p)
                 if cost < c:
+                    converged = c - cost < CONVERGED * c
                     p, r, c, lam = candidate_p, candidate, cost, lam * 0.3
                     break
                 lam *= 10
             else:
+                break
+            if converged:
                 break
         return p, _capped_rms(r)
 
