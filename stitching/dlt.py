@@ -124,7 +124,7 @@ def moving_dlt(
     sigma: float,
     gamma: float,
     centres_in: str = "src",
-    chunk: int = 96,
+    chunk: int = 48,
 ) -> np.ndarray:
     """Local homographies by Moving DLT (eqs. 6-7), one per row of ``centres``.
 
@@ -136,6 +136,8 @@ def moving_dlt(
     per-correspondence 9x9 blocks, so all centres cost one GEMM and a batched 9x9 eigh.
     Returns (C, 3, 3).
     """
+    if len(centres) == 0:
+        return np.empty((0, 3, 3))
     t_src, t_dst = normalising_transform(src), normalising_transform(dst)
     a = dlt_rows(_transform(t_src, src), _transform(t_dst, dst))
     blocks = np.einsum("nki,nkj->nij", a, a).reshape(len(src), 81)
@@ -152,18 +154,27 @@ def moving_dlt(
     side = max(span * np.sqrt(chunk / max(len(centres), 1)), 1.0)
     tiles = np.floor((centres - centres.min(axis=0)) / side)
     order = np.lexsort((centres[:, 0], tiles[:, 0], tiles[:, 1]))
+    # Anchors sorted by y: a chunk's neighbourhood is one slice of them, then an x test.
+    by_y = np.argsort(anchors[:, 1], kind="stable")
+    anchors, blocks = anchors[by_y].astype(np.float32), blocks[by_y]
     out = np.empty((len(centres), 3, 3))
     for start in range(0, len(centres), chunk):
         idx = order[start : start + chunk]
-        c = centres[idx]
+        c = centres[idx].astype(np.float32)
         lo, hi = c.min(axis=0) - reach, c.max(axis=0) + reach
-        near = np.flatnonzero(((anchors >= lo) & (anchors <= hi)).all(axis=1))
-        normal = np.broadcast_to(base, (len(c), 81)).copy()
+        first, last = np.searchsorted(anchors[:, 1], [lo[1], hi[1]], side="left")
+        near = first + np.flatnonzero(
+            (anchors[first:last, 0] >= lo[0]) & (anchors[first:last, 0] <= hi[0])
+        )
         if len(near):
             p = anchors[near]
+            # float32 suffices for the weights (px^2 to ~1e6, sigma^2 ~ 1e2).
             d2 = (c[:, 0:1] - p[None, :, 0]) ** 2 + (c[:, 1:2] - p[None, :, 1]) ** 2
-            extra = np.maximum(np.exp(-2.0 * d2 / sigma**2) - floor, 0.0)
-            normal += extra @ blocks[near]
+            extra = np.maximum(np.exp(d2 * np.float32(-2.0 / sigma**2)) - floor, 0.0)
+            normal = extra.astype(np.float64) @ blocks[near]
+            normal += base
+        else:
+            normal = np.broadcast_to(base, (len(c), 81))
         _, vecs = np.linalg.eigh(normal.reshape(-1, 9, 9))
         out[idx] = _finish(vecs[:, :, 0], t_src, t_dst)
     return out
