@@ -101,33 +101,42 @@ class MultiHomographyInliers:
             preference = np.zeros((n, k), np.float32)
             np.put_along_axis(preference, top, 1.0, axis=1)
             batch = min(self.refresh, self.hypotheses - k)
-            samples = [self._guided_sample(preference, top, m, rng) for _ in range(batch)]
+            samples = self._guided_samples(preference, m, batch, rng)
             new = transfer_residuals(self._fit(src, dst, samples), src, dst)
             residuals = np.concatenate([residuals, new], axis=1)
         return residuals
 
-    def _guided_sample(self, preference: np.ndarray, top: np.ndarray, m: int, rng) -> np.ndarray:
-        n = len(preference)
-        chosen = [int(rng.integers(n))]
-        weight = np.ones(n)
-        for _ in range(self.sample_size - 1):
-            # f(F_i, F_j) of eq. 1 for the last chosen i against every j: only the m columns
-            # of i's own top hypotheses can be shared.
-            weight = weight * preference[:, top[chosen[-1]]].sum(axis=1) / m
-            weight[chosen] = 0.0
-            cumulative = np.cumsum(weight)
-            if cumulative[-1] <= 0:
-                weight = np.ones(n)
-                weight[chosen] = 0.0
-                cumulative = np.cumsum(weight)
-            # Inverse-CDF draw: rng.choice(p=...) re-validates p on every call.
-            pick = np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")
-            chosen.append(int(min(pick, n - 1)))
-        return np.array(chosen)
+    def _guided_samples(self, preference: np.ndarray, m: int, count: int, rng) -> np.ndarray:
+        """(count, s) samples drawn together: each starts at a random match, and each next
+        match j is drawn with probability proportional to the product over the matches i
+        drawn so far of f(F_i, F_j) = |h^i_{1:m} ∩ h^j_{1:m}| / m (eq. 1), which is
+        ``preference @ preference[i] / m`` for the 0/1 rows of top-m hypotheses (a sample
+        whose weights all vanish goes on uniformly)."""
+        n, s = len(preference), self.sample_size
+        # The random numbers in the order one sample after another would draw them, so the
+        # hypotheses do not depend on how many are drawn together.
+        draws = np.array(
+            [[rng.integers(n)] + [rng.random() for _ in range(s - 1)] for _ in range(count)]
+        )
+        rows = np.arange(count)
+        chosen = np.empty((count, s), int)
+        chosen[:, 0] = draws[:, 0]
+        weight = np.ones((count, n))
+        for j in range(1, s):
+            weight *= (preference @ preference[chosen[:, j - 1]].T).T / m
+            weight[rows[:, None], chosen[:, :j]] = 0.0
+            dead = weight.sum(axis=1) <= 0
+            weight[dead] = 1.0
+            weight[rows[dead, None], chosen[dead, :j]] = 0.0
+            cumulative = np.cumsum(weight, axis=1)
+            # Inverse-CDF draws, one per sample.
+            drawn = draws[:, j] * cumulative[:, -1]
+            chosen[:, j] = np.minimum((cumulative <= drawn[:, None]).sum(axis=1), n - 1)
+        return chosen
 
     @staticmethod
     def _fit(src, dst, samples) -> np.ndarray:
-        idx = np.array(samples)
+        idx = np.asarray(samples)
         return fit_homographies_minimal(src[idx], dst[idx])
 
     def _cover(self, src, dst, pool, residuals) -> list[np.ndarray]:
