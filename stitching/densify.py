@@ -19,16 +19,24 @@ import numpy as np
 from .features import Matches, SiftMatcher
 from .mesh import MeshWarp, resample, sample
 
+#: Px of frame kept around the overlap's bounding box for the flow.
+FLOW_BORDER = 32
+
 
 @dataclass(frozen=True)
 class FlowDensifier:
-    """``spacing``: px between sampled correspondences; ``consistency``: max forward-backward
+    """``spacing``: px between sampled correspondences in FF's frame (``df_spacing`` in DF's,
+    where the fisheye compresses the overlap), widened so that no frame yields more than
+    ``max_points`` samples: the warp's fit costs in proportion to the correspondences, and
+    the Moving DLT kernel (sigma 12 px) already averages over ~20 of them at 6 px spacing,
+    so a large overlap gains nothing from more. ``consistency``: max forward-backward
     disagreement in px; ``margin``: px kept clear of the overlap's border."""
 
     spacing: int = 6
     consistency: float = 1.0
     margin: int = 4
     df_spacing: int = 4
+    max_points: int = 1500
 
     def correspondences(
         self,
@@ -51,11 +59,9 @@ class FlowDensifier:
 
     def in_df_frame(self, ff, df, df_mesh, ff_valid, df_valid):
         """Correspondences from DIS flow between DF and FF resampled into DF's frame."""
-        h, w = df.shape[:2]
         fh, fw = ff.shape[:2]
         map_x, map_y = df_mesh.forward_maps()
         inside = (map_x >= 0) & (map_x <= fw - 1) & (map_y >= 0) & (map_y <= fh - 1)
-        gy, gx = np.mgrid[0 : h : self.df_spacing, 0 : w : self.df_spacing]
         ff_pts, df_pts = self._track(
             cv2.cvtColor(df, cv2.COLOR_BGR2GRAY),
             df_valid & inside,
@@ -63,8 +69,7 @@ class FlowDensifier:
             ff_valid,
             map_x,
             map_y,
-            gx.ravel(),
-            gy.ravel(),
+            self.df_spacing,
             margin=2,
         )
         return df_pts, ff_pts
@@ -83,10 +88,6 @@ class FlowDensifier:
         """
         h, w = ff.shape[:2]
         map_x, map_y = df_mesh.inverse_maps((w, h), df_valid)
-        ys, xs = np.mgrid[
-            self.margin : h - self.margin : self.spacing,
-            self.margin : w - self.margin : self.spacing,
-        ]
         return self._track(
             cv2.cvtColor(ff, cv2.COLOR_BGR2GRAY),
             ff_valid,
@@ -94,17 +95,16 @@ class FlowDensifier:
             df_valid,
             map_x,
             map_y,
-            xs.ravel(),
-            ys.ravel(),
+            self.spacing,
             margin=self.margin,
         )
 
-    def _track(self, frame, frame_valid, other, other_valid, map_x, map_y, xs, ys, margin):
+    def _track(self, frame, frame_valid, other, other_valid, map_x, map_y, spacing, margin):
         """Flow from ``frame`` to ``other`` resampled into it by (map_x, map_y).
 
-        Returns (points in ``frame``, the matching points in ``other``) for the sample points
-        (xs, ys) inside the overlap whose flow passes the forward-backward check and lands
-        inside the overlap again.
+        Returns (points in ``frame``, the matching points in ``other``) for the points of a
+        grid of ``spacing`` px (or wider, see ``max_points``) inside the overlap whose flow
+        passes the forward-backward check and lands inside the overlap again.
         """
         h, w = frame.shape
         warped, shown = resample(cv2.cvtColor(other, cv2.COLOR_BGR2GRAY), other_valid, map_x, map_y)
@@ -114,15 +114,23 @@ class FlowDensifier:
             return np.zeros((0, 2)), np.zeros((0, 2))
         # Outside the overlap the flow would chase black borders; fill it with the frame.
         warped = np.where(overlap, warped, frame)
+        # Flow only over the overlap's bounding box (and a border for DIS's coarse levels):
+        # the overlap is often a third of the frame, and the flow is most of this stage.
+        x0, y0, bw, bh = cv2.boundingRect(overlap.astype(np.uint8))
+        x0, y0 = max(x0 - FLOW_BORDER, 0), max(y0 - FLOW_BORDER, 0)
+        box = np.s_[y0 : min(y0 + bh + 2 * FLOW_BORDER, h), x0 : min(x0 + bw + 2 * FLOW_BORDER, w)]
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        forward = dis.calc(frame, warped, None)
-        backward = dis.calc(warped, frame, None)
+        a, b = np.ascontiguousarray(frame[box]), np.ascontiguousarray(warped[box])
+        forward, backward = dis.calc(a, b, None), dis.calc(b, a, None)
+        stride = max(spacing, int(np.ceil(np.sqrt(overlap.sum() / self.max_points))))
+        ys, xs = np.mgrid[margin : h - margin : stride, margin : w - margin : stride]
         keep = overlap[ys, xs]
         xs, ys = xs[keep], ys[keep]
-        f = forward[ys, xs]
+        f = forward[ys - y0, xs - x0]
         tx = (xs + f[:, 0]).astype(np.float32)
         ty = (ys + f[:, 1]).astype(np.float32)
-        consistent = np.linalg.norm(f + sample(backward, tx, ty), axis=1) < self.consistency
+        back = sample(backward, tx - x0, ty - y0)
+        consistent = np.linalg.norm(f + back, axis=1) < self.consistency
         other_x, other_y = sample(map_x, tx, ty), sample(map_y, tx, ty)
         landed = overlap[
             np.clip(np.round(ty).astype(int), 0, h - 1),
@@ -159,12 +167,14 @@ class PrewarpMatcher:
         h, w = ff.shape[:2]
         map_x, map_y = df_mesh.inverse_maps((w, h), df_valid)
         warped, shown = resample(df, df_valid, map_x, map_y)
-        overlap = shown & ff_valid
-        if overlap.sum() < 100:
+        inside = cv2.erode((shown & ff_valid).astype(np.uint8), np.ones((9, 9)))
+        if inside.sum() < 100:
             return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-        pts, desc = self.matcher.detect(
-            warped, cv2.erode(overlap.astype(np.uint8), np.ones((9, 9)))
-        )
+        # SIFT over the overlap's bounding box only: its pyramid is most of the cost.
+        x0, y0, bw, bh = cv2.boundingRect(inside)
+        box = np.s_[y0 : y0 + bh, x0 : x0 + bw]
+        pts, desc = self.matcher.detect(warped[box], inside[box] > 0)
+        pts = pts + (x0, y0)
         ff_pts, ff_desc = ff_features
         found = self.matcher.match_descriptors(ff_pts, ff_desc, pts, desc, radius=self.radius)
         x, y = found.df[:, 0], found.df[:, 1]

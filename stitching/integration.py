@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from .dlt import apply_homography, moving_dlt
+from .errors import AlignmentError
 from .lens_prior import LensPairPrior
 from .mesh import MeshWarp
 
@@ -164,9 +165,14 @@ class IntegratedWarp:
             local = apply_homography(Hl, centres[supported])
         finite = np.isfinite(local).all(axis=1)
         supported, local = supported[finite], local[finite]
-        if prior is not None and len(supported) < 3:
-            # The prior places no vertex near FF: extend from the correspondences alone.
-            return self._extended(df_pts, ff_pts, grid, ff_size, df_valid, None)
+        if len(supported) < 3:
+            if prior is not None:
+                # The prior places no vertex near FF: extend from the correspondences alone.
+                return self._extended(df_pts, ff_pts, grid, ff_size, df_valid, None)
+            raise AlignmentError(
+                "the local fits have no finite image near the correspondences: the matches "
+                "are degenerate; retry with a static, well-textured scene in the shared view"
+            )
         S = fit_similarity(centres[supported], local)
         similar = apply_homography(S, centres)
         known = np.zeros(len(centres), bool)
