@@ -15,7 +15,7 @@ from .densify import FlowDensifier, PrewarpMatcher
 from .dlt import apply_homography, fit_homography, moving_dlt
 from .errors import AlignmentError
 from .features import Matches, SiftMatcher
-from .holdout import holdout_summary
+from .holdout import holdout_summary, unsupported_gaps
 from .images import check_image, valid_mask
 from .inliers import InlierSelection, MultiHomographyInliers
 from .integration import IntegratedWarp, fit_similarity, unfolded
@@ -228,12 +228,28 @@ class Aligner:
 
         held_out = self.holdout(warp, df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
         held_out /= np.sqrt(np.abs(np.linalg.det(df_mesh.jacobians(df_pts))))
-        holdout = holdout_summary(held_out, ff_pts, ff_size)
+        # The first correspondences are the feature matches, the rest dense flow.
+        matched = len(ff_pts) - dense
+        unsupported = unsupported_gaps(
+            df_mesh,
+            warp,
+            prior,
+            df_pts[:matched],
+            ff_pts[:matched],
+            df_valid,
+            ff_valid,
+            reach=self.holdout_block / 2,
+        )
+        holdout = holdout_summary(held_out, ff_pts, ff_size, unsupported)
         if not holdout["rms"] <= MAX_HOLDOUT:
+            share = holdout.get("unsupported_share", 0.0)
             raise AlignmentError(
                 f"the alignment's held-out error is {holdout['rms']:.1f} px RMS (limit "
                 f"{MAX_HOLDOUT:g}): correspondences it was not fitted to disagree with the "
-                "warp; retry with a static, well-textured scene in the shared view"
+                f"warp ({holdout['cv_rms']:.1f} px), and on the {100 * share:.0f} % of the "
+                "overlap that no feature match reaches the warp is "
+                f"{holdout.get('unsupported_gap', 0.0):.1f} px from what the matches predict; "
+                "retry with a static, well-textured scene in the shared view"
             )
         df_mesh = unfolded(df_mesh, ff_size, df_valid)
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
