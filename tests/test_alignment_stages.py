@@ -248,3 +248,77 @@ def test_a_few_gross_misses_do_not_swamp_the_held_out_estimate_but_many_count():
     errors[:30] = 100.0
     many = holdout_summary(errors, ff_pts, (640, 480))
     assert many["gross"] == 30 and many["rms"] > 15.0
+
+
+class _HomographyPrior:
+    """A stand-in lens prior: DF -> FF by H_TRUE (the prior's one method the warp uses)."""
+
+    def map(self, df_points):
+        return apply_homography(H_TRUE, df_points)
+
+
+def _flow_beyond_the_matches(flow_bias: float):
+    """A DF -> FF pair (H_TRUE, which the lens prior also is) whose feature matches cover
+    only the left half of the overlap, and dense flow all over it that, on the right half,
+    is off the truth by a bias growing linearly to ``flow_bias`` px at the right edge (flow
+    that locked onto a wrong pre-warp, say). Returns the correspondences, their held-out
+    errors (DF px) under the warp fitted to all of them, the unsupported part of the overlap
+    and the true RMS error of that warp over the overlap (DF px)."""
+    from stitching.align import Aligner
+    from stitching.holdout import unsupported_gaps
+    from stitching.integration import IntegratedWarp
+
+    rng = np.random.default_rng(11)
+    size = (640, 480)
+    valid = np.ones((480, 640), bool)
+    prior = _HomographyPrior()
+    features = rng.uniform([20, 20], [300, 460], (150, 2))
+    ys, xs = np.mgrid[4:480:8, 4:640:8]
+    dense = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float)
+    df = np.concatenate([features, dense])
+    ff = apply_homography(H_TRUE, df) + rng.normal(0, 0.2, df.shape)
+    ff[len(features) :, 1] += flow_bias * np.clip((dense[:, 0] - 320) / 320, 0, 1)
+    warp = IntegratedWarp()
+    Hg = fit_homography(df, ff)
+    _, df_mesh = warp.build(df, ff, Hg, size, size, valid, prior)
+    aligner = Aligner()
+    held_out = aligner.holdout(warp, df, ff, Hg, size, size, valid, prior)
+    held_out /= np.sqrt(np.abs(np.linalg.det(df_mesh.jacobians(df))))
+    n = len(features)
+    reach = aligner.holdout_block / 2
+    unsupported = unsupported_gaps(df_mesh, warp, prior, df[:n], ff[:n], valid, valid, reach)
+    # The truth over the overlap: every DF pixel (on a 4 px grid) that lands inside FF.
+    ys, xs = np.mgrid[0:480:4, 0:640:4]
+    p = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float)
+    truth = apply_homography(H_TRUE, p)
+    inside = (truth >= 0).all(axis=1) & (truth < size).all(axis=1)
+    scale = np.sqrt(np.abs(np.linalg.det(df_mesh.jacobians(p[inside]))))
+    error = np.linalg.norm(df_mesh.map_points(p[inside]) - truth[inside], axis=1) / scale
+    return df, held_out, unsupported, float(np.sqrt(np.nanmean(error**2)))
+
+
+def test_the_estimate_sees_a_warp_that_only_unchecked_flow_supports():
+    """Flow that no feature match backs pulls the right half of the warp up to 12 px off: the
+    blocked cross-validation alone is fooled (the flow agrees with itself), the estimate
+    over the whole overlap is within a factor of 2 of the true error."""
+    from stitching.holdout import holdout_summary
+
+    df, held_out, unsupported, true = _flow_beyond_the_matches(flow_bias=12.0)
+    assert true > 2.0
+    summary = holdout_summary(held_out, df, (640, 480), unsupported)
+    assert summary["cv_rms"] < true / 2  # what the estimate was before
+    assert 0.4 < summary["unsupported_share"] < 0.6
+    assert true / 2 <= summary["rms"] <= 2 * true
+
+
+def test_the_estimate_stays_low_where_the_flow_agrees_with_the_matches():
+    """The same coverage with flow that is right: the estimate stays near the true error
+    (well under the limit), as far from the matches they predict the same warp."""
+    from stitching.align import MAX_HOLDOUT
+    from stitching.holdout import holdout_summary
+
+    df, held_out, unsupported, true = _flow_beyond_the_matches(flow_bias=0.0)
+    assert true < 0.5
+    summary = holdout_summary(held_out, df, (640, 480), unsupported)
+    assert summary["unsupported_share"] > 0.4
+    assert summary["rms"] < 1.0 < MAX_HOLDOUT
