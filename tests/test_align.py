@@ -154,19 +154,21 @@ def test_a_model_for_scaled_images_maps_their_points_as_the_original_does(carpar
 
 @pytest.mark.slow
 def test_wide_images_are_aligned_at_the_working_width_and_the_model_scaled_up():
-    """room_rot90 at twice its rendered size: aligned as given, the warp does not hold (the
-    stages' pixel parameters suit ~640 px wide images): its held-out error, about 4 px RMS,
+    """room_a at twice its rendered size: aligned as given, the warp does not hold (the
+    stages' pixel parameters suit ~640 px wide images): its held-out error, about 7 px RMS,
     is over the 3 px limit (or, without that check, the residual over the 4 px one) and it
     fails.
     At the working width it aligns, and the scaled model is exactly the working-width model:
-    twice its ground-truth error in the big images' pixels. (That error, 1.7 px, is above the
-    rendered size's 0.6 px: the images went up and down again and are blurred.)"""
+    twice its ground-truth error (0.5 px) in the big images' pixels. (room_rot90, which this
+    test used before, is refused at the working width too since the held-out estimate covers
+    the whole overlap: 5.5 px estimated where the truth is 1.7 px, from the robot's body
+    beside its overlap, which its DF sees and where no match tests the warp.)"""
     import cv2
 
     from stitching import quality
     from stitching.scenes import RIGS, render_pair
 
-    pair = render_pair(RIGS["room_rot90"], noise_sigma=2, seed=1)
+    pair = render_pair(RIGS["room_a"], noise_sigma=2, seed=1)
     up = [cv2.resize(im, (1280, 960), interpolation=cv2.INTER_LINEAR) for im in (pair.ff, pair.df)]
     model = stitching.align(*up)
     assert model.image_size("ff") == model.image_size("df") == (1280, 960)
