@@ -30,7 +30,7 @@ MIN_FEATURES = 8
 @dataclass(frozen=True)
 class Unsupported:
     """The overlap, sampled every OVERLAP_STEP DF px, and its part the blocked cross-validation
-    cannot vouch for. ``weights``: |det J| of the warp at each sample (FF px per DF px), so
+    cannot vouch for. ``weights``: |det J| of the warp at each sample (FF px^2 per DF px^2), so
     that sums over samples are sums over FF's pixels, as the true error is (one per FF pixel
     that DF sees); ``far``: the samples farther than the cross-validation's reach from every
     feature correspondence; ``gaps``: at those, |warp(p) - f(p)| / sqrt|det J| (DF px), f the
