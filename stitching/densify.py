@@ -19,9 +19,6 @@ import numpy as np
 from .features import Matches, SiftMatcher
 from .mesh import MeshWarp, resample, sample
 
-#: Px of frame kept around the overlap's bounding box for the flow.
-FLOW_BORDER = 32
-
 
 @dataclass(frozen=True)
 class FlowDensifier:
@@ -114,23 +111,16 @@ class FlowDensifier:
             return np.zeros((0, 2)), np.zeros((0, 2))
         # Outside the overlap the flow would chase black borders; fill it with the frame.
         warped = np.where(overlap, warped, frame)
-        # Flow only over the overlap's bounding box (and a border for DIS's coarse levels):
-        # the overlap is often a third of the frame, and the flow is most of this stage.
-        x0, y0, bw, bh = cv2.boundingRect(overlap.astype(np.uint8))
-        x0, y0 = max(x0 - FLOW_BORDER, 0), max(y0 - FLOW_BORDER, 0)
-        box = np.s_[y0 : min(y0 + bh + 2 * FLOW_BORDER, h), x0 : min(x0 + bw + 2 * FLOW_BORDER, w)]
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        a, b = np.ascontiguousarray(frame[box]), np.ascontiguousarray(warped[box])
-        forward, backward = dis.calc(a, b, None), dis.calc(b, a, None)
+        forward, backward = dis.calc(frame, warped, None), dis.calc(warped, frame, None)
         stride = max(spacing, int(np.ceil(np.sqrt(overlap.sum() / self.max_points))))
         ys, xs = np.mgrid[margin : h - margin : stride, margin : w - margin : stride]
         keep = overlap[ys, xs]
         xs, ys = xs[keep], ys[keep]
-        f = forward[ys - y0, xs - x0]
+        f = forward[ys, xs]
         tx = (xs + f[:, 0]).astype(np.float32)
         ty = (ys + f[:, 1]).astype(np.float32)
-        back = sample(backward, tx - x0, ty - y0)
-        consistent = np.linalg.norm(f + back, axis=1) < self.consistency
+        consistent = np.linalg.norm(f + sample(backward, tx, ty), axis=1) < self.consistency
         other_x, other_y = sample(map_x, tx, ty), sample(map_y, tx, ty)
         landed = overlap[
             np.clip(np.round(ty).astype(int), 0, h - 1),
