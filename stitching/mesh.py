@@ -122,9 +122,20 @@ class MeshWarp:
         """Float32 (H, W) ``map_x, map_y`` of the image: where each of its pixels lands on the
         canvas (-10 where the warp has no finite image)."""
         w, h = self.image_size
-        ys, xs = np.mgrid[0:h, 0:w]
-        pos = self.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64))
-        pos = np.nan_to_num(pos, nan=-10.0).reshape(h, w, 2).astype(np.float32)
+        rows, cols = self.vertices.shape[:2]
+        # The pixel grid is separable: a pixel's cell and in-cell coordinates are its column's
+        # and its row's (the piecewise-linear map of map_points, without a gather per pixel).
+        fx, fy = ((np.arange(n) + 0.5) / self.step for n in (w, h))
+        c = np.clip(np.floor(fx).astype(int), 0, cols - 2)
+        r = np.clip(np.floor(fy).astype(int), 0, rows - 2)
+        a, b = (fx - c)[None, :, None], (fy - r)[:, None, None]
+        v = self.vertices.astype(np.float32)
+        top, bottom = v[r], v[r + 1]
+        v00, v01, v10, v11 = top[:, c], top[:, c + 1], bottom[:, c], bottom[:, c + 1]
+        first = v00 + a * (v01 - v00) + b * (v10 - v00)
+        second = v11 + (1 - a) * (v10 - v11) + (1 - b) * (v01 - v11)
+        pos = np.where(a + b <= 1.0, first, second)
+        pos = np.nan_to_num(pos, nan=-10.0, posinf=-10.0, neginf=-10.0)
         return np.ascontiguousarray(pos[..., 0]), np.ascontiguousarray(pos[..., 1])
 
     def inverse_maps(
