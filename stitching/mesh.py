@@ -128,7 +128,8 @@ class MeshWarp:
         fx, fy = ((np.arange(n) + 0.5) / self.step for n in (w, h))
         c = np.clip(np.floor(fx).astype(int), 0, cols - 2)
         r = np.clip(np.floor(fy).astype(int), 0, rows - 2)
-        a, b = (fx - c)[None, :, None], (fy - r)[:, None, None]
+        a = (fx - c).astype(np.float32)[None, :, None]
+        b = (fy - r).astype(np.float32)[:, None, None]
         v = self.vertices.astype(np.float32)
         top, bottom = v[r], v[r + 1]
         v00, v01, v10, v11 = top[:, c], top[:, c + 1], bottom[:, c], bottom[:, c + 1]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -104,6 +105,25 @@ def test_mesh_forward_and_inverse_maps_agree_with_the_homography():
     back = np.stack([map_x[canvas[:, 1], canvas[:, 0]], map_y[canvas[:, 1], canvas[:, 0]]], 1)
     expected = apply_homography(np.linalg.inv(H_TRUE), canvas.astype(float))
     assert np.abs(back - expected).max() < 0.02
+
+
+@pytest.mark.parametrize("size", [(640, 480), (641, 479), (100, 37)])
+def test_mesh_forward_maps_are_map_points_at_every_pixel(size):
+    """The separable fast path of forward_maps is the piecewise-linear map of map_points, for
+    image sides that are and are not multiples of the step; -10 where a vertex is not
+    finite; float32 maps that cv2.remap takes."""
+    grid = MeshWarp.grid(size, 8.0)
+    vertices = grid * 1.1 + 5 + 3 * np.sin(grid / 50)
+    vertices[2, 3] = np.nan
+    mesh = MeshWarp(size, 8.0, vertices)
+    map_x, map_y = mesh.forward_maps()
+    ys, xs = np.mgrid[0 : size[1], 0 : size[0]]
+    expected = mesh.map_points(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float))
+    expected = np.nan_to_num(expected, nan=-10.0).reshape(size[1], size[0], 2)
+    assert map_x.dtype == map_y.dtype == np.float32 and (map_x == -10).any()
+    assert np.abs(map_x - expected[..., 0]).max() < 1e-3
+    assert np.abs(map_y - expected[..., 1]).max() < 1e-3
+    cv2.remap(np.zeros((size[1], size[0]), np.uint8), map_x, map_y, cv2.INTER_LINEAR)
 
 
 def test_mesh_jacobian_matches_finite_differences():
