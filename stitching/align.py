@@ -221,6 +221,13 @@ class Aligner:
             # Robust refit: flow vectors the fitted warp cannot explain are outliers.
             gap = np.linalg.norm(df_mesh.map_points(df_pts) - ff_pts, axis=1)
             fits = np.nan_to_num(gap, nan=np.inf) < self.outlier_px
+            if fits.sum() < MIN_INLIERS:
+                raise AlignmentError(
+                    f"the warp fitted to {len(fits)} feature matches and flow vectors explains "
+                    f"only {fits.sum()} of them within {self.outlier_px:g} px (need "
+                    f"{MIN_INLIERS}): the shared view gives no consistent alignment; retry "
+                    "with a static, well-textured scene in the shared view"
+                )
             ff_pts, df_pts = ff_pts[fits], df_pts[fits]
             dense = int(fits[len(inl) :].sum())
             prior = self._prior(df_pts, ff_pts, df_size, ff_size, start=prior)

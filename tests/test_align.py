@@ -100,6 +100,27 @@ def test_images_that_do_not_overlap():
         stitching.align(a, b)
 
 
+class _FlowOnNothing:
+    """A densifier stage whose "flow" points every DF sample at a random FF pixel, as flow
+    that locked onto nothing would (a stand-in stage, not a mock: it replaces DIS flow,
+    which does not fail this way on a real pair)."""
+
+    def correspondences(self, ff, df, df_mesh, ff_valid, df_valid):
+        rng = np.random.default_rng(5)
+        ys, xs = np.mgrid[8:480:12, 8:640:12]
+        df_pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float)
+        return rng.uniform([0, 0], [640, 480], df_pts.shape), df_pts
+
+
+def test_flow_that_no_warp_explains_is_refused(carpark):
+    """When the warp fitted to the matches and the flow explains almost none of them, the
+    refusal says so (it used to go on with no correspondences at all)."""
+    from stitching.align import Aligner
+
+    with pytest.raises(stitching.AlignmentError, match="explains only"):
+        Aligner(densifier=_FlowOnNothing()).align(*carpark)
+
+
 def test_absurd_residual_is_refused(carpark_model):
     ff_pts, df_pts = carpark_model.inlier_matches
     with pytest.raises(stitching.AlignmentError, match="residual"):
