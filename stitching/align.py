@@ -70,10 +70,12 @@ class Aligner:
         if self.rematcher is None:
             self.rematcher = PrewarpMatcher(self.matcher)
 
-    def _prior(self, df_pts, ff_pts, df_size, ff_size, start=None) -> LensPairPrior | None:
+    def _prior(
+        self, df_pts, ff_pts, df_size, ff_size, start=None, family=None
+    ) -> LensPairPrior | None:
         if not self.lens_prior:
             return None
-        fitted = fit_lens_prior(df_pts, ff_pts, df_size, ff_size, start=start)
+        fitted = fit_lens_prior(df_pts, ff_pts, df_size, ff_size, start=start, family=family)
         if (
             fitted is None
             or (start is not None and fitted.rms > max(2.0, 1.5 * start.rms))
@@ -199,7 +201,8 @@ class Aligner:
             )
             matches = matches.concat(extra)
             inl, selection, _, _ = self._consistent(matches, df_size, ff_size)
-            prior = self._prior(inl.df, inl.ff, df_size, ff_size)
+            # The rotation-only model finds the wrong matches; the family is chosen without them.
+            prior = self._prior(inl.df, inl.ff, df_size, ff_size, family="division")
             if prior is not None:
                 inl = inl.subset(~prior.outliers(inl.df, inl.ff))
                 prior = self._prior(inl.df, inl.ff, df_size, ff_size)

@@ -353,6 +353,7 @@ def fit_lens_prior(
     iterations: int = 30,
     start: LensPairPrior | None = None,
     max_points: int = 400,
+    family: str | None = None,
 ) -> LensPairPrior | None:
     """Robust fit of the prior to DF->FF correspondences (Levenberg-Marquardt, Huber).
 
@@ -364,8 +365,9 @@ def fit_lens_prior(
     flexible family only if it halves the rotation-only model's error) is fitted to all;
     its wrong matches (:meth:`LensPairPrior.outliers`) are then dropped and it is refined
     again. A flexible model that the overlap does not pin down extrapolates
-    badly into the held-out squares, so the simpler model wins there. Returns None when the
-    fit does not explain the data (RMS > 8 px).
+    badly into the held-out squares, so the simpler model wins there. ``family`` (one of
+    FAMILIES) skips that choice. Returns None when the fit does not explain the data
+    (RMS > 8 px).
     """
     if len(df_pts) < 20:
         return None
@@ -377,7 +379,7 @@ def fit_lens_prior(
         free = ROTATION_ONLY if start.family == "division" else None
         objective = _objective(df_pts, ff_pts, start.family, start.params, df_size, ff_size, free)
         return _accepted(*objective.refine(start.params.copy(), iterations // 3), start.family)
-    family = _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations)
+    family = family or _chosen_family(df_pts, ff_pts, df_size, ff_size, iterations)
     p = _rotation_only(df_pts, ff_pts, df_size, ff_size)
     free = ROTATION_ONLY if family == "division" else None
     if family != "division":
