@@ -105,15 +105,23 @@ def opus_encoder() -> Any:
 
 #: Where Debian keeps ALSA's configuration (package libasound2-data).
 SYSTEM_ALSA_DIR = Path("/usr/share/alsa")
+#: Where distributions keep ALSA's plugins (Debian's multiarch directory first).
+SYSTEM_ALSA_PLUGIN_DIRS = ("/usr/lib/*/alsa-lib", "/usr/lib64/alsa-lib", "/usr/lib/alsa-lib")
 
 
 def use_system_alsa_config() -> None:
     """PyAV's wheel carries its own libasound, built to read its configuration (which names
-    every device, ``hw:1,0`` included) from its build directory (``/tmp/vendor/share/alsa``),
+    every device, ``hw:1,0`` included) from its build directory (``/tmp/vendor/share/alsa``)
+    and to load its plugins (PulseAudio's among them) from ``/tmp/vendor/lib/alsa-lib``,
     which no machine has: point it at the system's, unless told otherwise."""
     if (SYSTEM_ALSA_DIR / "alsa.conf").is_file():
         os.environ.setdefault("ALSA_CONFIG_DIR", str(SYSTEM_ALSA_DIR))
         os.environ.setdefault("ALSA_CONFIG_PATH", str(SYSTEM_ALSA_DIR / "alsa.conf"))
+    plugins = [
+        d for pattern in SYSTEM_ALSA_PLUGIN_DIRS for d in sorted(Path("/").glob(pattern[1:]))
+    ]
+    if plugins:
+        os.environ.setdefault("ALSA_PLUGIN_DIR", str(plugins[0]))
 
 
 def open_device(spec: AudioSpec, mode: Literal["r", "w"]) -> Any:

@@ -36,10 +36,12 @@ def _listening(port: int) -> bool:
 class Daemon:
     """A program started by a test, its output in ``log``; stopped by its own PID."""
 
-    def __init__(self, argv: list[str], log: Path, cwd: Path) -> None:
+    def __init__(self, argv: list[str], log: Path, cwd: Path, env: dict | None = None) -> None:
         self.log = log
         self._out = open(log, "ab")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=self._out, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            argv, cwd=cwd, stdout=self._out, stderr=subprocess.STDOUT, env=env
+        )
 
     def wait_port(self, port: int, what: str, timeout: float = 20) -> None:
         def up() -> bool:
