@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
 import threading
@@ -117,11 +118,9 @@ def use_system_alsa_config() -> None:
     if (SYSTEM_ALSA_DIR / "alsa.conf").is_file():
         os.environ.setdefault("ALSA_CONFIG_DIR", str(SYSTEM_ALSA_DIR))
         os.environ.setdefault("ALSA_CONFIG_PATH", str(SYSTEM_ALSA_DIR / "alsa.conf"))
-    plugins = [
-        d for pattern in SYSTEM_ALSA_PLUGIN_DIRS for d in sorted(Path("/").glob(pattern[1:]))
-    ]
+    plugins = [d for pattern in SYSTEM_ALSA_PLUGIN_DIRS for d in sorted(glob.glob(pattern))]
     if plugins:
-        os.environ.setdefault("ALSA_PLUGIN_DIR", str(plugins[0]))
+        os.environ.setdefault("ALSA_PLUGIN_DIR", plugins[0])
 
 
 def open_device(spec: AudioSpec, mode: Literal["r", "w"]) -> Any:

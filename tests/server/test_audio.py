@@ -56,6 +56,14 @@ def tone(hz: float, seconds: float, amplitude: float = 0.3, rate: int = SAMPLE_R
     return (amplitude * 32767 * np.sin(2 * np.pi * hz * t)).astype(np.int16)
 
 
+def decoded(packets) -> np.ndarray:
+    """The microphone's Opus packets decoded to 48 kHz mono samples (float)."""
+    decoder = av.CodecContext.create("libopus", "r")
+    mono = av.AudioResampler(format="s16", layout="mono", rate=SAMPLE_RATE)
+    frames = [m for p in packets for f in decoder.decode(p.packet()) for m in mono.resample(f)]
+    return np.concatenate([f.to_ndarray().reshape(-1) for f in frames]).astype(np.float64)
+
+
 def write_wav(path: Path, samples: np.ndarray, rate: int = SAMPLE_RATE) -> Path:
     with wave.open(str(path), "wb") as out:
         out.setnchannels(1)
@@ -164,11 +172,7 @@ def test_file_microphone_is_encoded_once_in_real_time(tmp_path):
     gaps = np.diff([p.captured for p in packets])
     assert gaps == pytest.approx(np.full(gaps.size, FRAME_SAMPLES / SAMPLE_RATE), abs=1e-6)
     assert abs(packets[0].captured - t0) < 0.2
-    decoder = av.CodecContext.create("libopus", "r")
-    mono = av.AudioResampler(format="s16", layout="mono", rate=SAMPLE_RATE)
-    frames = [m for p in packets for f in decoder.decode(p.packet()) for m in mono.resample(f)]
-    decoded = [f.to_ndarray().reshape(-1) for f in frames]
-    pcm = np.concatenate(decoded).astype(np.float64)
+    pcm = decoded(packets)
     assert dominant_hz(pcm[SAMPLE_RATE // 10 :]) == pytest.approx(1234, abs=15)
     assert -15 < mic.device.level_dbfs < -10  # 0.3 of full scale: -13.5 dBFS
     assert 0 < mic.device.cpu_s < 1.0  # its thread's own CPU time over the second

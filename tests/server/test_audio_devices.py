@@ -15,20 +15,17 @@ import os
 import time
 from pathlib import Path
 
-import av
 import numpy as np
 import pytest
 
-from server.audio import SAMPLE_RATE, AudioSpec, Ducker, Microphone, Speaker
+from server.audio import FRAME_SAMPLES, SAMPLE_RATE, AudioSpec, Ducker, Microphone, Speaker
 from server.playback import PlaybackClock
 
 from .harness import require, wait_for
 from .netpeers import Daemon
-from .test_audio import dominant_hz, stereo_frame, tone
+from .test_audio import decoded, dominant_hz, stereo_frame, tone
 
 PULSEAUDIO = "/usr/bin/pulseaudio"
-
-FRAME = 960  # 20 ms at 48 kHz
 
 
 @pytest.fixture
@@ -76,7 +73,7 @@ def test_the_microphone_captures_an_alsa_device(alsa_pcms):
     assert mic.device.error is None, mic.device.status()
     packets = got[:40]  # 0.8 s, within the 1 s the PCM's file holds
     assert len(packets) == 40
-    assert np.all(np.diff([p.pts for p in packets]) == FRAME)
+    assert np.all(np.diff([p.pts for p in packets]) == FRAME_SAMPLES)
     pcm = decoded(packets)
     assert dominant_hz(pcm[SAMPLE_RATE // 10 :]) == pytest.approx(1234, abs=15)
     rms = np.sqrt(np.mean(pcm[SAMPLE_RATE // 10 :] ** 2)) / 32767
@@ -90,30 +87,22 @@ def test_the_speaker_plays_to_an_alsa_device(alsa_pcms):
     speaker = Speaker(AudioSpec("alsa", "telestitch_speaker"), Ducker(15, -45))
     speaker.start()
     voice = tone(700, 0.4)
-    for i in range(0, voice.size, FRAME):
-        speaker.play(stereo_frame(voice[i : i + FRAME]))
-        time.sleep(FRAME / SAMPLE_RATE)
+    for i in range(0, voice.size, FRAME_SAMPLES):
+        speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
+        time.sleep(FRAME_SAMPLES / SAMPLE_RATE)
     deadline = time.monotonic() + 5
-    while speaker.device.packets < voice.size // FRAME and time.monotonic() < deadline:
+    while speaker.device.packets < voice.size // FRAME_SAMPLES and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(0.2)  # the last frame through the muxer
     speaker.stop()
     speaker.join(5)
     assert speaker.device.error is None, speaker.device.status()
     pcm = np.fromfile(played, "<i2")
-    assert pcm.size >= voice.size - FRAME
+    assert pcm.size >= voice.size - FRAME_SAMPLES
     assert dominant_hz(pcm) == pytest.approx(700, abs=15)
     n = min(pcm.size, voice.size)
     correlation = np.corrcoef(pcm[:n].astype(np.float64), voice[:n].astype(np.float64))[0, 1]
     assert correlation > 0.99
-
-
-def decoded(packets) -> np.ndarray:
-    """The microphone's Opus packets decoded to 48 kHz mono samples (float)."""
-    decoder = av.CodecContext.create("libopus", "r")
-    mono = av.AudioResampler(format="s16", layout="mono", rate=SAMPLE_RATE)
-    frames = [m for p in packets for f in decoder.decode(p.packet()) for m in mono.resample(f)]
-    return np.concatenate([f.to_ndarray().reshape(-1) for f in frames]).astype(np.float64)
 
 
 class PulseAudio(Daemon):
@@ -158,12 +147,12 @@ def test_the_speaker_and_the_microphone_through_pulseaudio(pulseaudio):
     speaker = Speaker(AudioSpec("pulse", "telestitch"), Ducker(15, -45))
     mic.start()
     speaker.start()
-    wait_for(lambda: mic.device.state == "live", 10, f"the microphone: {mic.device.status()}")
-    wait_for(lambda: speaker.device.state == "live", 10, f"the speaker: {speaker.device.status()}")
+    wait_for(lambda: mic.device.state == "live", 10, "the microphone to go live")
+    wait_for(lambda: speaker.device.state == "live", 10, "the speaker to go live")
     voice = tone(700, 0.6)
-    for i in range(0, voice.size, FRAME):
-        speaker.play(stereo_frame(voice[i : i + FRAME]))
-        time.sleep(FRAME / SAMPLE_RATE)
+    for i in range(0, voice.size, FRAME_SAMPLES):
+        speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
+        time.sleep(FRAME_SAMPLES / SAMPLE_RATE)
     time.sleep(0.5)  # the sink's latency and the monitor's
     speaker.stop()
     mic.stop()
