@@ -339,7 +339,7 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         "browser_frames": _browser_frames(inbound0, inbound1, wall),
         "camera_fps": {n: c["fps"] for n, c in status1["cameras"].items()},
         "camera_decoding": {
-            n: {k: c.get(k) for k in ("codec", "lowres", "decoded_size", "frame_size")}
+            n: {k: c.get(k) for k in ("codec", "decoder", "lowres", "decoded_size", "frame_size")}
             for n, c in status1["cameras"].items()
         },
         "stages": status1.get("stages"),

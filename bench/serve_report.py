@@ -152,10 +152,12 @@ def _conditions(r: dict[str, Any]) -> str:
 
 
 def _report_cameras(r: dict[str, Any]) -> None:
-    """How each camera was decoded: its codec, lowres and sizes."""
+    """How each camera was decoded: its codec, by which library, lowres and sizes."""
     for name, c in (r.get("camera_decoding") or {}).items():
+        library = f" ({c['decoder']})" if c.get("decoder") else ""
         print(
-            f"  {name.upper()} decoding            {c['codec']}, lowres {c['lowres']}: decoded "
+            f"  {name.upper()} decoding            {c['codec']}{library}, lowres {c['lowres']}: "
+            "decoded "
             f"{_wxh(c['decoded_size'])}, handed on at {_wxh(c['frame_size'])}"
         )
 

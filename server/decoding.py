@@ -3,11 +3,14 @@ reader thread as BGR at the working size (``process_width`` wide), the size the 
 aligned and the frames stitched at, so that no pixel beyond it is converted, copied through
 shared memory or resampled again.
 
-- MJPEG (what webcams send at 1080p) is decoded at 1/2, 1/4 or 1/8 of its size (FFmpeg's
-  ``lowres``: the IDCT drops the high frequencies) whenever that is still at least the
-  working size;
+- MJPEG (what webcams send at 1080p) is decoded at 1/2, 1/4 or 1/8 of its size (a scaled
+  IDCT drops the high frequencies) whenever that is still at least the working size, by
+  libjpeg-turbo (OpenCV's ``imdecode``), straight to BGR: at 1080p it takes under half the
+  time of FFmpeg's MJPEG decoder at the same ``lowres``. A frame libjpeg-turbo refuses goes
+  to FFmpeg's decoder (with that ``lowres``);
 - other codecs decode at their size with FFmpeg's decoder threads;
-- then one swscale pass converts to BGR and resamples to the working size together.
+- then one pass resamples to the working size (swscale converts to BGR in the same pass;
+  OpenCV resamples the MJPEG frames, already BGR).
 
 The time of each stage (decoding, resampling) is kept for ``/api/status``.
 """
@@ -17,8 +20,10 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from .stats import Timings
@@ -32,6 +37,34 @@ MJPEG_MAX_LOWRES = 3
 #: (no aliasing at 1/3 and below, where bilinear reads only some of them).
 INTERPOLATION = "AREA"
 AV_CODEC_FLAG_LOW_DELAY = 1 << 19
+#: ``imdecode`` flags by ``lowres``; a camera's JPEG carries no orientation to apply.
+JPEG_FLAGS = {
+    k: flag | cv2.IMREAD_IGNORE_ORIENTATION
+    for k, flag in enumerate(
+        (
+            cv2.IMREAD_COLOR,
+            cv2.IMREAD_REDUCED_COLOR_2,
+            cv2.IMREAD_REDUCED_COLOR_4,
+            cv2.IMREAD_REDUCED_COLOR_8,
+        )
+    )
+}
+
+
+@dataclass(frozen=True)
+class JpegFrame:
+    """One MJPEG packet decoded by libjpeg-turbo: BGR at 1/2**lowres, and its time (s)."""
+
+    array: np.ndarray
+    time: float | None
+
+    @property
+    def width(self) -> int:
+        return self.array.shape[1]
+
+    @property
+    def height(self) -> int:
+        return self.array.shape[0]
 
 
 def working_size(size: tuple[int, int], width: int) -> tuple[int, int]:
@@ -95,17 +128,20 @@ class StreamDecoder:
         if live:
             ctx.flags |= AV_CODEC_FLAG_LOW_DELAY
         self.decoded_size: tuple[int, int] | None = None
+        #: Which library decoded the last frame: "libjpeg-turbo" or "ffmpeg".
+        self.library: str | None = None
         self._reformatter = VideoReformatter()  # keeps its swscale context from frame to frame
         self.decode_ms = decode_ms or Timings()
         self.resample_ms = resample_ms or Timings()
 
     def frames(self, container: Any) -> Iterator[Any]:
-        """The stream's decoded frames, each decode timed apart from waiting for its packet
-        (for a live camera, most of the time between two frames)."""
+        """The stream's decoded frames (PyAV frames, or :class:`JpegFrame` for MJPEG), each
+        decode timed apart from waiting for its packet (for a live camera, most of the time
+        between two frames)."""
         spent = 0.0
         for packet in container.demux(self.stream):
             t0 = time.perf_counter()
-            frames = packet.decode()
+            frames = self._decoded(packet)
             spent += time.perf_counter() - t0
             if not frames:
                 continue  # held back: frame threads' first packets, B-frames, the end's flush
@@ -113,15 +149,38 @@ class StreamDecoder:
             spent = 0.0
             yield from frames
 
+    def _decoded(self, packet: Any) -> list[Any]:
+        """The frames of one packet: an MJPEG packet by libjpeg-turbo (by FFmpeg if it
+        refuses it), any other by FFmpeg."""
+        if self.codec == "mjpeg" and packet.size:
+            array = cv2.imdecode(np.frombuffer(bytes(packet), np.uint8), JPEG_FLAGS[self.lowres])
+            if array is not None:
+                self.library = "libjpeg-turbo"
+                seconds = None if packet.pts is None else float(packet.pts * packet.time_base)
+                return [JpegFrame(array, seconds)]
+        frames = packet.decode()
+        if frames:
+            self.library = "ffmpeg"
+        return frames
+
     def image(self, frame: Any) -> np.ndarray:
-        """``frame`` as BGR (H, W, 3) uint8 at the working size: one swscale pass."""
+        """``frame`` as BGR (H, W, 3) uint8 at the working size: one resampling pass."""
         t0 = time.perf_counter()
         if (frame.width, frame.height) != self.decoded_size:
             self._sized(frame.width, frame.height)
         w, h = self.size
-        out = self._reformatter.reformat(
-            frame, w, h, "bgr24", interpolation=INTERPOLATION
-        ).to_ndarray()
+        if isinstance(frame, JpegFrame):
+            out = frame.array
+            if out.shape[:2] != (h, w):
+                # The scaled IDCT has already low-passed the frame: under 2x, bilinear is
+                # closer to the whole frame area-shrunk than an area average (39-39.9 dB
+                # against 35.7-39.3 on photos at 1080p -> 640x360) and ~5x faster.
+                shrink = cv2.INTER_LINEAR if out.shape[1] < 2 * w else cv2.INTER_AREA
+                out = cv2.resize(out, (w, h), interpolation=shrink)
+        else:
+            out = self._reformatter.reformat(
+                frame, w, h, "bgr24", interpolation=INTERPOLATION
+            ).to_ndarray()
         self.resample_ms.add(1e3 * (time.perf_counter() - t0))
         return out
 

@@ -187,6 +187,7 @@ class CameraFeed:
             "size": _size(self.pushed_size if decoder is None else decoder.camera_size),
             # What the decoder made (MJPEG at 1/2**lowres) and what is handed on to stitch.
             "codec": None if decoder is None else decoder.codec,
+            "decoder": None if decoder is None else decoder.library,
             "lowres": 0 if decoder is None else decoder.lowres,
             "decoded_size": None if decoder is None else _size(decoder.decoded_size),
             "frame_size": None if frame is None else [frame.image.shape[1], frame.image.shape[0]],

@@ -82,7 +82,10 @@ def test_the_report_says_the_conditions_decoding_and_stages(capsys):
         "stitch": {"ms_p50": 5.0, "ms_p95": 7.0},
         "encode": {"VP8": {"ms_p50": 4.0, "ms_p95": 6.0}},
     }
-    decoding = {"codec": "mjpeg", "lowres": 1, "decoded_size": [960, 540], "frame_size": [640, 360]}
+    decoding = {
+        "codec": "mjpeg", "decoder": "libjpeg-turbo", "lowres": 1, "decoded_size": [960, 540],
+        "frame_size": [640, 360],
+    }  # fmt: skip
     figures = _figures(
         camera_codec="mjpeg", settings={"align_nice": "0"}, load_before=1.5, load_after=1.7,
         stages=stages, camera_decoding={"ff": decoding},
@@ -90,5 +93,5 @@ def test_the_report_says_the_conditions_decoding_and_stages(capsys):
     assert serve.report(figures) is True
     out = capsys.readouterr().out
     assert "mjpeg clips, align_nice=0, load average 1.5 before, 1.7 after" in out
-    assert "lowres 1: decoded 960x540, handed on at 640x360" in out
+    assert "mjpeg (libjpeg-turbo), lowres 1: decoded 960x540, handed on at 640x360" in out
     assert "decode ff 2.0/3.0" in out and "stitch 5.0/7.0" in out and "encode VP8 4.0/6.0" in out

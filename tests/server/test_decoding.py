@@ -63,25 +63,29 @@ def _first_frames(tmp_path, clip: Path, process_width: int, frames: int = 3):
 
 
 @pytest.mark.parametrize(
-    ("clip", "lowres", "decoded"),
+    ("clip", "lowres", "decoded", "library"),
     [
-        ("mjpeg1080", 1, [960, 540]),  # 1/4 would be 480x270, narrower than 640
-        ("mjpeg720", 1, [640, 360]),  # 1/2 is the working size itself
-        ("h264720", 0, [1280, 720]),  # H.264 has no reduced-size decoding
+        ("mjpeg1080", 1, [960, 540], "libjpeg-turbo"),  # 1/4 would be 480x270, under 640
+        ("mjpeg720", 1, [640, 360], "libjpeg-turbo"),  # 1/2 is the working size itself
+        ("h264720", 0, [1280, 720], "ffmpeg"),  # H.264 has no reduced-size decoding
     ],
 )
 def test_a_camera_is_decoded_no_larger_than_the_working_size_needs(
-    tmp_path, clips, clip, lowres, decoded
+    tmp_path, clips, clip, lowres, decoded, library
 ):
     status, image, stages = _first_frames(tmp_path, clips[clip], process_width=640)
     camera = [1920, 1080] if clip == "mjpeg1080" else [1280, 720]
     assert status["size"] == camera
     assert status["lowres"] == lowres
+    assert status["decoder"] == library
     assert status["decoded_size"] == decoded
     assert status["frame_size"] == [640, 360]
     assert image.shape == (360, 640, 3) and image.dtype == np.uint8
-    # A file decodes with frame threads: its decode figure is the wait, at times ~0.
-    assert stages["decode"]["ms_p50"] is not None and stages["resample"]["ms_p50"] > 0
+    # A file decodes with FFmpeg's frame threads: its decode figure is the wait, at times ~0.
+    assert stages["decode"]["ms_p50"] is not None
+    # A frame decoded at the working size is not resampled: its figure may round to 0.
+    resampled = stages["resample"]["ms_p50"]
+    assert resampled is not None and (decoded == [640, 360] or resampled > 0)
 
 
 def test_the_reduced_decode_shows_the_same_picture(tmp_path, clips):
@@ -93,6 +97,17 @@ def test_the_reduced_decode_shows_the_same_picture(tmp_path, clips):
     expected = cv2.resize(whole, (640, 360), interpolation=cv2.INTER_AREA)
     diff = np.abs(image.astype(np.int16) - expected.astype(np.int16))
     assert float(np.mean(diff)) < 3.0 and float(np.percentile(diff, 99)) <= 10
+
+
+def test_a_jpeg_libjpeg_turbo_refuses_is_decoded_by_ffmpeg(tmp_path, clips, monkeypatch):
+    """libjpeg-turbo decodes every JPEG our encoders make, so its refusal is stood in for
+    (``imdecode`` returning None, as it does for a frame it cannot read): FFmpeg's decoder
+    takes the frame, at the same reduced size."""
+    monkeypatch.setattr("server.decoding.cv2.imdecode", lambda *_: None)
+    status, image, _ = _first_frames(tmp_path, clips["mjpeg1080"], process_width=640)
+    assert status["decoder"] == "ffmpeg"
+    assert status["lowres"] == 1 and status["decoded_size"] == [960, 540]
+    assert image.shape == (360, 640, 3)
 
 
 def test_without_a_working_width_the_camera_is_decoded_whole(tmp_path, clips):
