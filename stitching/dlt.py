@@ -101,6 +101,12 @@ def fit_homographies_minimal(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return H
 
 
+#: The upper triangle of a symmetric 9x9 matrix, and where each of its 81 entries is in it.
+_UPPER = np.triu_indices(9)
+_MIRRORED = np.empty((9, 9), int)
+_MIRRORED[_UPPER] = _MIRRORED.T[_UPPER] = np.arange(len(_UPPER[0]))
+
+
 def _similarity_stack(scale, centre, post_shift=None):
     """(M, 3, 3) matrices x -> scale * (x - centre) (+ post_shift)."""
     m = len(scale)
@@ -140,7 +146,8 @@ def moving_dlt(
         return np.empty((0, 3, 3))
     t_src, t_dst = normalising_transform(src), normalising_transform(dst)
     a = dlt_rows(_transform(t_src, src), _transform(t_dst, dst))
-    blocks = np.einsum("nki,nkj->nij", a, a).reshape(len(src), 81)
+    # A_i^T A_i is symmetric: its 45 upper-triangle entries are summed, then mirrored.
+    blocks = (a[:, :, _UPPER[0]] * a[:, :, _UPPER[1]]).sum(axis=1)
     anchors = src if centres_in == "src" else dst
     # sum_i max(e_i, gamma)^2 K_i = gamma^2 sum_i K_i + sum_i (e_i^2 - gamma^2)_+ K_i, and the
     # second sum only has terms within `reach` of the centre: centres are processed in
@@ -157,6 +164,9 @@ def moving_dlt(
     # Anchors sorted by y: a chunk's neighbourhood is one slice of them, then an x test.
     by_y = np.argsort(anchors[:, 1], kind="stable")
     anchors, blocks = anchors[by_y].astype(np.float32), blocks[by_y]
+    # A centre beyond `reach` of every anchor has the global normal matrix: its homography
+    # is computed once.
+    global_h = None
     out = np.empty((len(centres), 3, 3))
     for start in range(0, len(centres), chunk):
         idx = order[start : start + chunk]
@@ -166,15 +176,20 @@ def moving_dlt(
         near = first + np.flatnonzero(
             (anchors[first:last, 0] >= lo[0]) & (anchors[first:last, 0] <= hi[0])
         )
+        local = np.zeros(len(c), bool)
         if len(near):
             p = anchors[near]
             # float32 suffices for the weights (px^2 to ~1e6, sigma^2 ~ 1e2).
             d2 = (c[:, 0:1] - p[None, :, 0]) ** 2 + (c[:, 1:2] - p[None, :, 1]) ** 2
             extra = np.maximum(np.exp(d2 * np.float32(-2.0 / sigma**2)) - floor, 0.0)
-            normal = extra.astype(np.float64) @ blocks[near]
+            local = extra.any(axis=1)
+        if local.any():
+            normal = extra[local].astype(np.float64) @ blocks[near]
             normal += base
-        else:
-            normal = np.broadcast_to(base, (len(c), 81))
-        _, vecs = np.linalg.eigh(normal.reshape(-1, 9, 9))
-        out[idx] = _finish(vecs[:, :, 0], t_src, t_dst)
+            _, vecs = np.linalg.eigh(normal[:, _MIRRORED])
+            out[idx[local]] = _finish(vecs[:, :, 0], t_src, t_dst)
+        if not local.all():
+            if global_h is None:
+                global_h = _finish(np.linalg.eigh(base[_MIRRORED])[1][:, 0], t_src, t_dst)
+            out[idx[~local]] = global_h
     return out
