@@ -157,21 +157,24 @@ class MeshWarp:
         good = np.abs(det) > 1e-9
         canvas_tri, image_tri, C = canvas_tri[good], image_tri[good], C[good]
         affine = image_tri.transpose(0, 2, 1) @ np.linalg.inv(C)  # (T, 2, 3) canvas -> image
+        if len(affine) == 0:
+            return tuple(np.full((height, width), -1.0, np.float32) for _ in "xy")
         labels = np.full((height, width), -1, np.int32)
         fixed = np.round(canvas_tri * (1 << _SHIFT)).astype(np.int32)
         lo = fixed.min(axis=1) >> _SHIFT
         hi = fixed.max(axis=1) >> _SHIFT
         visible = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
-        for t in np.flatnonzero(visible):
-            cv2.fillConvexPoly(labels, fixed[t], int(t), lineType=cv2.LINE_8, shift=_SHIFT)
-        ys, xs = np.nonzero(labels >= 0)
-        lab = labels[ys, xs]
-        map_x = np.full((height, width), -1.0, np.float32)
-        map_y = np.full((height, width), -1.0, np.float32)
-        A = affine[lab]
-        map_x[ys, xs] = A[:, 0, 0] * xs + A[:, 0, 1] * ys + A[:, 0, 2]
-        map_y[ys, xs] = A[:, 1, 0] * xs + A[:, 1, 1] * ys + A[:, 1, 2]
-        return map_x, map_y
+        shown = np.flatnonzero(visible)
+        for t, corners in zip(shown.tolist(), fixed[shown], strict=True):
+            cv2.fillConvexPoly(labels, corners, t, lineType=cv2.LINE_8, shift=_SHIFT)
+        # Over the whole canvas (label -1 reads the last triangle, then is masked): one
+        # gather per coefficient, no scatter of the covered pixels.
+        a = affine.reshape(-1, 6).T
+        xs, ys = np.arange(width)[None, :], np.arange(height)[:, None]
+        covered = labels >= 0
+        map_x = np.where(covered, a[0][labels] * xs + a[1][labels] * ys + a[2][labels], -1.0)
+        map_y = np.where(covered, a[3][labels] * xs + a[4][labels] * ys + a[5][labels], -1.0)
+        return map_x.astype(np.float32), map_y.astype(np.float32)
 
 
 def _touches_mask(image_tri: np.ndarray, mask: np.ndarray, step: float) -> np.ndarray:
