@@ -259,8 +259,9 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
             return
         if service.get("/api/status")["stitch"]["model_id"] == job.get("id"):
             realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
-            stats = service.get(job["url"]).get("stats") or {}
-            realign["align_s"] = stats.get("seconds")  # stitching.align alone
+            state = service.get(job["url"])
+            realign["align_s"] = (state.get("stats") or {}).get("seconds")  # stitching.align
+            realign["phases"] = state.get("phases") or {}
             return
         state = service.get(job["url"]) if "url" in job else {"state": "failed"}
         if state.get("state") == "failed":

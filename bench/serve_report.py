@@ -111,6 +111,10 @@ def report(r: dict[str, Any]) -> bool:
             f"{'':25s}of which stitching.align "
             f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process)"
         )
+        phases = ra.get("phases")
+        if phases:
+            steps = ", ".join(f"{name} {at:.2f}" for name, at in phases.items())
+            p(f"{'':25s}the job's steps ended at (s after it started): {steps}")
         p(
             f"  fps during realign     lowest second {ra['fps_min_during']} {ra['fps_during']}  "
             f"[{_verdict(ra['fps_min_during'] >= REALIGN_MIN_FPS)} >= {REALIGN_MIN_FPS:.0f}]"

@@ -54,6 +54,13 @@ class RealignJob:
     started: float | None = None
     finished: float | None = None
     stats: dict | None = None
+    #: Seconds after ``started`` at which each step ended: "collected" (the frame pairs
+    #: taken), "aligned" (the model back from the alignment process), "in_use" (the worker
+    #: checked it and stitches with it), "saved" (it is the model on disk).
+    phases: dict[str, float] = field(default_factory=dict)
+
+    def mark(self, phase: str) -> None:
+        self.phases[phase] = round(time.time() - (self.started or self.created), 3)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -244,8 +251,10 @@ class AlignmentManager:
         pairs = await self._collect(job)
         if pairs is None:
             return
+        job.mark("collected")
         candidate = self.state_dir / "candidates" / f"{job.id}.npz"
         result = await asyncio.to_thread(self._aligner.run, pairs, str(candidate))
+        job.mark("aligned")
         if "error" in result:
             return self._fail(job, result["error"])
         job.stats = result["stats"]
@@ -256,6 +265,7 @@ class AlignmentManager:
             with contextlib.suppress(OSError):
                 candidate.unlink()
             return self._fail(job, f"the new model was refused: {report.error}")
+        job.mark("in_use")
         try:
             await asyncio.to_thread(self._save, job, candidate)
         except OSError as exc:
@@ -263,6 +273,7 @@ class AlignmentManager:
             with contextlib.suppress(OSError):
                 candidate.unlink()
             return self._fail(job, f"the new model could not be saved, the old one is kept: {exc}")
+        job.mark("saved")
         self.current = {
             "id": job.id,
             "source": "aligned",

@@ -4,7 +4,6 @@ is loaded in a thread beside the stream and swapped in between two frames."""
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import logging
 import os
@@ -100,8 +99,8 @@ class _Worker:
         sample = {n: image.copy() for n, image in self.sample.items()}
 
         def run() -> None:
-            with contextlib.suppress(OSError):  # behind the stream
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+            # At the stream's own priority: it is ~40 ms of CPU, which niced behind a busy
+            # stream and browser took 0.2-0.4 s of a realignment's time to come into use.
             try:
                 loaded = load_model(ref, self.layout, sample)
             except Exception as exc:

@@ -202,6 +202,10 @@ def test_a_realignment_on_several_frame_pairs_taken_over_time(server):
     state = wait_for(finished, 120, "the realignment on three pairs", interval=0.2)
     assert state["state"] == "done", state
     assert state["frames"] == 3 and state["seconds"] >= 0.6  # collecting took the span
+    phases = state["phases"]
+    assert list(phases) == ["collected", "aligned", "in_use", "saved"]
+    assert 0.6 <= phases["collected"] < phases["aligned"] <= phases["in_use"] <= phases["saved"]
+    assert phases["aligned"] - phases["collected"] >= state["stats"]["seconds"]
     assert state["stats"]["pairs"] == 3
     # status tells the model's own estimate of its error, without the per-cell map
     held_out = server.status()["model"]["stats"]["holdout_px"]

@@ -21,7 +21,8 @@ def _figures(**changes) -> dict:
         "received_to_display_p50_ms": 10, "received_to_display_p95_ms": 15,
         "cpu_service_pct": 80, "cpu_browser_pct": 40, "cpu_share_pct": 60,
         "realign": {"http": 202, "in_use_s": 2.0, "align_s": 1.5, "fps_min_during": 28,
-                    "fps_during": [29, 28, 30]},
+                    "fps_during": [29, 28, 30],
+                    "phases": {"collected": 0.03, "aligned": 1.71, "in_use": 1.85}},
     }  # fmt: skip
     for key, value in changes.items():
         if key in r["realign"]:
@@ -33,7 +34,9 @@ def _figures(**changes) -> dict:
 
 def test_a_run_within_every_bound_passes(capsys):
     assert serve.report(_figures()) is True
-    assert "FAIL" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "FAIL" not in out
+    assert "steps ended at (s after it started): collected 0.03, aligned 1.71, in_use 1.85" in out
 
 
 @pytest.mark.parametrize(
