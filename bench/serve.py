@@ -356,6 +356,9 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
         before = per_second_fps(frames, t0, t0 + 1000 * int((posted - t0) // 1000))
         after = per_second_fps(frames, w_end, w_end + 1000 * int((t1 - w_end) // 1000))
         out["fps_outside_realign"] = before + after
+        # Capture-to-display of the frames shown outside the realignment's window.
+        outside = [ms for shown, ms, _ in lat if t0 <= shown <= t1 and not posted <= shown < w_end]
+        out["latency_p95_outside_realign_ms"] = percentiles(outside, (0.95,), 1)[0]
         realign["fps_min_during"] = min(window) if window else 0
         realign["fps_during"] = window
         realign.pop("posted_ms")

@@ -76,6 +76,9 @@ def report(r: dict[str, Any]) -> bool:
             f"{r['latency_samples']} frames  [{_verdict(l95 <= TARGET_P95_MS)} p95 <= "
             f"{TARGET_P95_MS:.0f} ms]"
         )
+    outside = r.get("latency_p95_outside_realign_ms")
+    if outside is not None:
+        p(f"{'':25s}p95 {outside:.1f} ms outside the realignment's window")
     p(
         f"  capture-to-encoder     p50 {r['pipeline_ms_p50']} ms, p95 {r['pipeline_ms_p95']} ms "
         f"(of which the two cameras' capture skew p50 {r['pair_skew_ms_p50']} ms, "

@@ -17,6 +17,7 @@ def _figures(**changes) -> dict:
         "server_fps": 30.0, "camera_fps": {"ff": 30, "df": 30},
         "stitch_ms_p50": 6.0, "stitch_ms_p95": 9.0, "latency_p50_ms": 40.0,
         "latency_p95_ms": 60.0, "latency_samples": 500, "pipeline_ms_p50": 15,
+        "latency_p95_outside_realign_ms": 52.5,
         "pipeline_ms_p95": 20, "pair_skew_ms_p50": 1, "pair_skew_ms_p95": 2,
         "received_to_display_p50_ms": 10, "received_to_display_p95_ms": 15,
         "cpu_service_pct": 80, "cpu_browser_pct": 40, "cpu_share_pct": 60,
