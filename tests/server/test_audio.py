@@ -51,6 +51,16 @@ def dominant_hz(samples: np.ndarray, rate: int = SAMPLE_RATE) -> float:
     return float(np.argmax(spectrum) * rate / samples.size)
 
 
+def play_in_real_time(speaker, voice: np.ndarray) -> None:
+    """``voice`` (mono int16) to ``speaker`` frame by frame, each when it is due on one
+    clock: a sleep after each frame would fall behind by the loop's own time, and a real-time
+    sink (PulseAudio's) would then play gaps."""
+    start = time.monotonic()
+    for k, i in enumerate(range(0, voice.size, FRAME_SAMPLES)):
+        time.sleep(max(0.0, start + k * FRAME_SAMPLES / SAMPLE_RATE - time.monotonic()))
+        speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
+
+
 def tone(hz: float, seconds: float, amplitude: float = 0.3, rate: int = SAMPLE_RATE) -> np.ndarray:
     t = np.arange(int(seconds * rate)) / rate
     return (amplitude * 32767 * np.sin(2 * np.pi * hz * t)).astype(np.int16)
@@ -240,9 +250,7 @@ def test_file_speaker_is_a_timeline(tmp_path):
     speaker.start()
     voice = tone(700, 0.2)
     for burst in range(2):
-        for i in range(0, voice.size, FRAME_SAMPLES):
-            speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
-            time.sleep(FRAME_SAMPLES / SAMPLE_RATE)
+        play_in_real_time(speaker, voice)
         if burst == 0:
             time.sleep(0.5)
     assert ducker.ducked()  # the voice, just heard, ducks the microphone

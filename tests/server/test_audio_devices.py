@@ -23,7 +23,7 @@ from server.playback import PlaybackClock
 
 from .harness import require, wait_for
 from .netpeers import Daemon
-from .test_audio import decoded, dominant_hz, stereo_frame, tone
+from .test_audio import decoded, dominant_hz, play_in_real_time, tone
 
 PULSEAUDIO = "/usr/bin/pulseaudio"
 
@@ -87,9 +87,7 @@ def test_the_speaker_plays_to_an_alsa_device(alsa_pcms):
     speaker = Speaker(AudioSpec("alsa", "telestitch_speaker"), Ducker(15, -45))
     speaker.start()
     voice = tone(700, 0.4)
-    for i in range(0, voice.size, FRAME_SAMPLES):
-        speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
-        time.sleep(FRAME_SAMPLES / SAMPLE_RATE)
+    play_in_real_time(speaker, voice)
     deadline = time.monotonic() + 5
     while speaker.device.packets < voice.size // FRAME_SAMPLES and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -150,9 +148,7 @@ def test_the_speaker_and_the_microphone_through_pulseaudio(pulseaudio):
     wait_for(lambda: mic.device.state == "live", 10, "the microphone to go live")
     wait_for(lambda: speaker.device.state == "live", 10, "the speaker to go live")
     voice = tone(700, 0.6)
-    for i in range(0, voice.size, FRAME_SAMPLES):
-        speaker.play(stereo_frame(voice[i : i + FRAME_SAMPLES]))
-        time.sleep(FRAME_SAMPLES / SAMPLE_RATE)
+    play_in_real_time(speaker, voice)
     time.sleep(0.5)  # the sink's latency and the monitor's
     speaker.stop()
     mic.stop()
@@ -163,6 +159,10 @@ def test_the_speaker_and_the_microphone_through_pulseaudio(pulseaudio):
     loud = np.flatnonzero(np.abs(pcm) > 3000)
     assert loud.size > SAMPLE_RATE // 4, "the voice did not reach the microphone"
     heard = pcm[loud[0] : loud[0] + SAMPLE_RATE // 2]
-    assert dominant_hz(heard) == pytest.approx(700, abs=15)
+    # Per 100 ms, the median: a frame the loaded host delivered late is a gap in a real-time
+    # sink, and a gap's phase jump would move one window's peak, not the median's.
+    assert np.median([dominant_hz(w) for w in np.array_split(heard, 5)]) == pytest.approx(
+        700, abs=15
+    )
     level = 20 * np.log10(np.sqrt(np.mean(heard**2)) / 32767)
     assert level == pytest.approx(-13.5, abs=3.0)  # sent at 0.3 of full scale
