@@ -164,8 +164,7 @@ def _report_cameras(r: dict[str, Any]) -> None:
         library = f" ({c['decoder']})" if c.get("decoder") else ""
         print(
             f"  {name.upper()} decoding            {c['codec']}{library}, lowres {c['lowres']}: "
-            "decoded "
-            f"{_wxh(c['decoded_size'])}, handed on at {_wxh(c['frame_size'])}"
+            f"decoded {_wxh(c['decoded_size'])}, handed on at {_wxh(c['frame_size'])}"
         )
 
 

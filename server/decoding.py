@@ -153,7 +153,7 @@ class StreamDecoder:
         """The frames of one packet: an MJPEG packet by libjpeg-turbo (by FFmpeg if it
         refuses it), any other by FFmpeg."""
         if self.codec == "mjpeg" and packet.size:
-            array = cv2.imdecode(np.frombuffer(bytes(packet), np.uint8), JPEG_FLAGS[self.lowres])
+            array = cv2.imdecode(np.frombuffer(packet, np.uint8), JPEG_FLAGS[self.lowres])
             if array is not None:
                 self.library = "libjpeg-turbo"
                 seconds = None if packet.pts is None else float(packet.pts * packet.time_base)

@@ -99,8 +99,8 @@ class _Worker:
         sample = {n: image.copy() for n, image in self.sample.items()}
 
         def run() -> None:
-            # At the stream's own priority: it is ~40 ms of CPU, which niced behind a busy
-            # stream and browser took 0.2-0.4 s of a realignment's time to come into use.
+            # At the stream's own priority: it is ~0.1 s of CPU, which niced behind a busy
+            # stream and browser took up to 0.9 s of a realignment's time to come into use.
             try:
                 loaded = load_model(ref, self.layout, sample)
             except Exception as exc:
