@@ -1,7 +1,14 @@
 """The alignment process: ``stitching.align`` in a process of its own, never on the event
-loop, behind the stream: niced (``align_nice``) and with one thread for OpenCV and numpy's
-BLAS (``align_threads``), so that a realignment takes the CPU the stream leaves and the stream
-keeps its rate; and how the service describes a model.
+loop, behind the stream: under Linux's ``SCHED_IDLE`` policy (``align_idle``), else niced
+(``align_nice``), and with one thread for OpenCV and numpy's BLAS (``align_threads``), so that
+a realignment takes the CPU the stream leaves and the stream keeps its rate; and how the
+service describes a model.
+
+Why ``SCHED_IDLE`` and not a nice value alone: a niced process still competes for the core.
+With a 1080p stream and its browser on the 2 cores, an alignment loop niced by 10 took the
+stream's p95 capture-to-display from 50 to 145 ms and a second's frame rate down to 22; under
+``SCHED_IDLE`` it left them at 62 ms and 28 fps, and aligned at the same pace (2.4-2.9 s a pair
+beside the stream, 1.2 s alone).
 """
 
 from __future__ import annotations
@@ -47,10 +54,12 @@ class AlignProcess:
     and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
     thread."""
 
-    def __init__(self, nice: int = 0, threads: int | None = None) -> None:
+    def __init__(self, nice: int = 0, threads: int | None = None, idle: bool = False) -> None:
         # The thread counts are read as the libraries load, before the child's first line.
         env = {} if threads is None else {v: str(threads) for v in THREAD_VARIABLES}
-        self._child = ChildProcess(_align_main, "telestitch-align", nice=nice, env=env)
+        self._child = ChildProcess(
+            _align_main, "telestitch-align", nice=nice, idle=idle, env=env
+        )
         self.threads = threads
         self._lock = threading.Lock()
 
@@ -137,6 +146,25 @@ def describe_model(model: Any) -> dict[str, Any]:
 
 def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, default=lambda o: getattr(o, "tolist", str)(o)))
+
+
+#: ``os.sched_getscheduler``'s policies by the name status gives them.
+POLICIES = {
+    getattr(os, f"SCHED_{name.upper()}"): name
+    for name in ("other", "batch", "idle", "fifo", "rr")
+    if hasattr(os, f"SCHED_{name.upper()}")
+}
+
+
+def policy_of(pid: int | None) -> str | None:
+    """The process's scheduling policy ("other", "idle", ...; None when it is not running
+    or the system does not say)."""
+    if pid is None or not hasattr(os, "sched_getscheduler"):
+        return None
+    try:
+        return POLICIES.get(os.sched_getscheduler(pid), "unknown")
+    except OSError:
+        return None
 
 
 def nice_of(pid: int | None) -> int | None:

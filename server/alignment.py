@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from .aligner import AlignProcess, FramePair, nice_of, read_model_info
+from .aligner import AlignProcess, FramePair, nice_of, policy_of, read_model_info
 from .atomic import replace_atomically
 from .pairing import Pairer, describe_down
 from .worker import WorkerClient
@@ -83,6 +83,7 @@ class AlignmentManager:
         worker: WorkerClient,
         nice: int = 0,
         threads: int | None = None,
+        idle: bool = False,
     ) -> None:
         self.state_dir = state_dir
         self.pairer = pairer
@@ -90,7 +91,7 @@ class AlignmentManager:
         self.jobs: OrderedDict[str, RealignJob] = OrderedDict()
         self.current: dict[str, Any] | None = None
         self.notice: str | None = None
-        self._aligner = AlignProcess(nice, threads)
+        self._aligner = AlignProcess(nice, threads, idle)
         self._active: RealignJob | None = None
         self._tasks: set[asyncio.Task] = set()
 
@@ -319,6 +320,7 @@ class AlignmentManager:
             "process": {
                 "pid": pid,
                 "nice": nice_of(pid),
+                "policy": policy_of(pid),
                 "threads": self._aligner.threads,
             },
         }

@@ -103,11 +103,20 @@ def serve(channel: Channel, handle: Callable[[Any], Any]) -> None:
 
 
 def _entry(
-    main: Callable[..., None], conn: Connection, log_level: int, nice: int, args: tuple
+    main: Callable[..., None],
+    conn: Connection,
+    log_level: int,
+    nice: int,
+    idle: bool,
+    args: tuple,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the service's to handle
     if nice:
         os.nice(nice)
+    if idle and hasattr(os, "SCHED_IDLE"):
+        # Before any thread starts: threads inherit their creator's policy.
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     name = mp.current_process().name
     logging.basicConfig(level=log_level, format=f"{name} %(levelname)s %(message)s")
     with contextlib.suppress(KeyboardInterrupt):
@@ -134,18 +143,22 @@ def _environment(env: dict[str, str]) -> Iterator[None]:
 class ChildProcess:
     """One child running ``main`` (a module-level function: it is pickled to the child).
     ``start`` blocks until the child is ready: call it from a thread, not the event loop.
-    ``nice`` lowers the child's priority by that much; ``env`` adds to its environment."""
+    ``nice`` lowers the child's priority by that much; ``idle`` runs it under Linux's
+    ``SCHED_IDLE`` policy (a core only when no other thread wants it); ``env`` adds to its
+    environment."""
 
     def __init__(
         self,
         main: Callable[..., None],
         name: str,
         nice: int = 0,
+        idle: bool = False,
         env: dict[str, str] | None = None,
     ) -> None:
         self.main = main
         self.name = name
         self.nice = nice
+        self.idle = idle
         self.env = dict(env or {})
         self._ctx = mp.get_context("spawn")
         self._proc: mp.process.BaseProcess | None = None
@@ -175,7 +188,7 @@ class ChildProcess:
         level = logging.getLogger().getEffectiveLevel()
         proc = self._ctx.Process(
             target=_entry,
-            args=(self.main, child, level, self.nice, args),
+            args=(self.main, child, level, self.nice, self.idle, args),
             name=self.name,
             daemon=True,
         )

@@ -67,6 +67,7 @@ class Service:
             self.worker,
             nice=settings.align_nice,
             threads=settings.align_threads,
+            idle=settings.align_idle,
         )
         # The microphone plays a file or the demo on the file cameras' clock: in step with them.
         clock = next((s.clock for s in self.sources if isinstance(s, PyAVSource)), PlaybackClock())

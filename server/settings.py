@@ -95,6 +95,12 @@ class Settings(BaseSettings):
         "the aspect; MJPEG cameras are decoded at 1/2 to 1/8 of their size where that is still "
         "as wide); 0 keeps the camera size",
     )
+    align_idle: bool = Field(
+        True,
+        description="Run the alignment process under Linux's SCHED_IDLE policy: it gets a "
+        "core only when the stream leaves one idle, where a niced process still competes "
+        "(elsewhere, and when false, align_nice alone)",
+    )
     align_nice: int = Field(
         10,
         ge=0,

@@ -1,6 +1,7 @@
 """What each frame costs, stage by stage, in ``/api/status`` and ``/metrics`` (a real service
 with a real Chromium viewer, so that the encoder runs); and the alignment process behind the
-stream: niced, with one thread for numpy's BLAS (real processes, checked through /proc)."""
+stream: under SCHED_IDLE, niced, with one thread for numpy's BLAS (real processes, checked
+through /proc)."""
 
 from __future__ import annotations
 
@@ -18,22 +19,30 @@ def _threads(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/task"))
 
 
+def _policies(pid: int) -> set[int]:
+    """The scheduling policy of each of the process's threads."""
+    return {os.sched_getscheduler(int(tid)) for tid in os.listdir(f"/proc/{pid}/task")}
+
+
 def _environ(pid: int) -> list[bytes]:
     return Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS starts no thread anyway")
-def test_the_alignment_process_runs_niced_with_one_thread():
+def test_the_alignment_process_runs_idle_niced_with_one_thread():
     own = os.getpriority(os.PRIO_PROCESS, 0)
     before = os.environ.get("OPENBLAS_NUM_THREADS")
     counts = {}
     for threads in (1, None):
-        aligner = AlignProcess(nice=10, threads=threads)
+        idle = threads == 1
+        aligner = AlignProcess(nice=10, threads=threads, idle=idle)
         aligner.warm()
         try:
             pid = aligner.pid
             assert pid is not None and pid != os.getpid()
             assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 10)
+            # Every thread, those OpenCV and OpenBLAS start too, under the process's policy.
+            assert _policies(pid) == {os.SCHED_IDLE if idle else os.SCHED_OTHER}
             counts[threads] = _threads(pid)
             if threads == 1:
                 assert b"OPENBLAS_NUM_THREADS=1" in _environ(pid)
@@ -74,3 +83,4 @@ def test_status_and_metrics_give_each_stage_its_cost(tmp_path, carpark_videos):
         process = status["alignment"]["process"]
         service = os.getpriority(os.PRIO_PROCESS, server.proc.pid)
         assert process["nice"] == min(19, service + 10) and process["threads"] == 1
+        assert process["policy"] == "idle"  # SCHED_IDLE: a core only when the stream leaves one
