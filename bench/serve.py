@@ -257,8 +257,10 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     def watch_realign() -> None:
         if job is None or "in_use_s" in realign:
             return
-        if service.get("/api/status")["stitch"]["model_id"] == job.get("id"):
+        status = service.get("/api/status")
+        if status["stitch"]["model_id"] == job.get("id"):
             realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
+            realign["process"] = status["alignment"]["process"]  # its policy, nice, threads
             state = service.get(job["url"])
             realign["align_s"] = (state.get("stats") or {}).get("seconds")  # stitching.align
             realign["phases"] = state.get("phases") or {}

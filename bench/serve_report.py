@@ -110,9 +110,16 @@ def report(r: dict[str, Any]) -> bool:
             f"{REALIGN_MAX_S:.0f} s]{'  error: ' + ra['error'] if ra.get('error') else ''}"
         )
         align_s = ra.get("align_s")
+        proc = ra.get("process") or {}
+        how = ", ".join(
+            f"{label} {proc[key]}"
+            for key, label in (("policy", "policy"), ("nice", "nice"), ("threads", "threads"))
+            if proc.get(key) is not None
+        )
         p(
             f"{'':25s}of which stitching.align "
-            f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process)"
+            f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process"
+            f"{': ' + how if how else ''})"
         )
         phases = ra.get("phases")
         if phases:

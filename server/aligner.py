@@ -57,9 +57,7 @@ class AlignProcess:
     def __init__(self, nice: int = 0, threads: int | None = None, idle: bool = False) -> None:
         # The thread counts are read as the libraries load, before the child's first line.
         env = {} if threads is None else {v: str(threads) for v in THREAD_VARIABLES}
-        self._child = ChildProcess(
-            _align_main, "telestitch-align", nice=nice, idle=idle, env=env
-        )
+        self._child = ChildProcess(_align_main, "telestitch-align", nice=nice, idle=idle, env=env)
         self.threads = threads
         self._lock = threading.Lock()
 

@@ -23,7 +23,8 @@ def _figures(**changes) -> dict:
         "cpu_service_pct": 80, "cpu_browser_pct": 40, "cpu_share_pct": 60,
         "realign": {"http": 202, "in_use_s": 2.0, "align_s": 1.5, "fps_min_during": 28,
                     "fps_during": [29, 28, 30],
-                    "phases": {"collected": 0.03, "aligned": 1.71, "in_use": 1.85}},
+                    "phases": {"collected": 0.03, "aligned": 1.71, "in_use": 1.85},
+                    "process": {"pid": 7, "nice": 10, "policy": "idle", "threads": 1}},
     }  # fmt: skip
     for key, value in changes.items():
         if key in r["realign"]:
@@ -38,6 +39,7 @@ def test_a_run_within_every_bound_passes(capsys):
     out = capsys.readouterr().out
     assert "FAIL" not in out
     assert "steps ended at (s after it started): collected 0.03, aligned 1.71, in_use 1.85" in out
+    assert "(in the alignment process: policy idle, nice 10, threads 1)" in out
 
 
 @pytest.mark.parametrize(
