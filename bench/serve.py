@@ -262,7 +262,9 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
             realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
             realign["process"] = status["alignment"]["process"]  # its policy, nice, threads
             state = service.get(job["url"])
-            realign["align_s"] = (state.get("stats") or {}).get("seconds")  # stitching.align
+            stats = state.get("stats") or {}
+            realign["align_s"] = stats.get("seconds")  # stitching.align
+            realign["align_cpu_s"] = stats.get("cpu_seconds")
             realign["phases"] = state.get("phases") or {}
             return
         state = service.get(job["url"]) if "url" in job else {"state": "failed"}

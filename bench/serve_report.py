@@ -116,9 +116,11 @@ def report(r: dict[str, Any]) -> bool:
             for key, label in (("policy", "policy"), ("nice", "nice"), ("threads", "threads"))
             if proc.get(key) is not None
         )
+        cpu_s = ra.get("align_cpu_s")
         p(
             f"{'':25s}of which stitching.align "
-            f"{'-' if align_s is None else f'{align_s:.2f} s'} (in the alignment process"
+            f"{'-' if align_s is None else f'{align_s:.2f} s'}"
+            f"{'' if cpu_s is None else f' ({cpu_s:.2f} s of CPU)'} (in the alignment process"
             f"{': ' + how if how else ''})"
         )
         phases = ra.get("phases")

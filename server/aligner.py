@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -112,13 +113,17 @@ def align_and_save(pairs: list[FramePair], path: str) -> dict[str, Any]:
     import stitching
 
     (ff, df), *more = pairs
+    cpu = time.process_time()
     try:
         model = stitching.align(ff, df, more_pairs=more)
     except stitching.AlignmentError as exc:
         return {"error": str(exc)}
+    cpu = time.process_time() - cpu
     model.save(path)
     result = describe_model(model)
     result["stats"]["pairs"] = len(pairs)
+    # Beside "seconds" (wall): what it cost, and so what share of a core it got.
+    result["stats"]["cpu_seconds"] = round(cpu, 3)
     return result
 
 

@@ -207,6 +207,8 @@ def test_a_realignment_on_several_frame_pairs_taken_over_time(server):
     assert 0.6 <= phases["collected"] < phases["aligned"] <= phases["in_use"] <= phases["saved"]
     assert phases["aligned"] - phases["collected"] >= state["stats"]["seconds"]
     assert state["stats"]["pairs"] == 3
+    # One thread: the alignment's CPU time is at most its wall time (and some of it).
+    assert 0 < state["stats"]["cpu_seconds"] <= state["stats"]["seconds"] + 0.05
     # status tells the model's own estimate of its error, without the per-cell map
     held_out = server.status()["model"]["stats"]["holdout_px"]
     assert held_out["rms"] > 0 and held_out["p90"] > 0 and "map" not in held_out

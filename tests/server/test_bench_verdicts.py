@@ -21,7 +21,8 @@ def _figures(**changes) -> dict:
         "pipeline_ms_p95": 20, "pair_skew_ms_p50": 1, "pair_skew_ms_p95": 2,
         "received_to_display_p50_ms": 10, "received_to_display_p95_ms": 15,
         "cpu_service_pct": 80, "cpu_browser_pct": 40, "cpu_share_pct": 60,
-        "realign": {"http": 202, "in_use_s": 2.0, "align_s": 1.5, "fps_min_during": 28,
+        "realign": {"http": 202, "in_use_s": 2.0, "align_s": 1.5, "align_cpu_s": 0.9,
+                    "fps_min_during": 28,
                     "fps_during": [29, 28, 30],
                     "phases": {"collected": 0.03, "aligned": 1.71, "in_use": 1.85},
                     "process": {"pid": 7, "nice": 10, "policy": "idle", "threads": 1}},
@@ -39,7 +40,7 @@ def test_a_run_within_every_bound_passes(capsys):
     out = capsys.readouterr().out
     assert "FAIL" not in out
     assert "steps ended at (s after it started): collected 0.03, aligned 1.71, in_use 1.85" in out
-    assert "(in the alignment process: policy idle, nice 10, threads 1)" in out
+    assert "stitching.align 1.50 s (0.90 s of CPU) (in the alignment process: policy idle," in out
 
 
 @pytest.mark.parametrize(
