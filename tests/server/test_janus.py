@@ -2,7 +2,11 @@
 Janus on loopback (only its streaming plugin and HTTP transport, configured by the test in a
 folder of its own), and a real Chromium page, the product's web/janus.html, plays it through
 Janus with Janus's REST API. The page counts the frames it presents and reads the latency
-probe stamped into them (it survives Janus: it is in the pixels)."""
+probe stamped into them (it survives Janus: it is in the pixels).
+
+The cameras are two looping clips of the real carpark pair, as a robot's are cameras: the
+embedded demo's renderer would take a share of the two cores that no robot spends (with it,
+the page saw 26.5 fps through Janus; with the clips 29.1-29.3, 2026-12-24)."""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ import time
 
 import pytest
 
-from .harness import CHROMIUM, ServerProcess, chromium, require, wait_for
+from .harness import CHROMIUM, chromium, file_server, require, wait_for
 from .netpeers import Janus
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -35,12 +39,12 @@ def janus(tmp_path):
         server.stop()
 
 
-def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus):
+def test_a_page_plays_the_fdf_video_through_janus(tmp_path, janus, carpark_videos):
     require(CHROMIUM, "chromium")
 
-    server = ServerProcess(
-        tmp_path / "state",
-        tmp_path / "server.log",
+    server = file_server(
+        tmp_path,
+        carpark_videos,
         sfu_rtp=f"127.0.0.1:{janus.video_port}",
         latency_probe=1,
     ).start()
