@@ -53,13 +53,27 @@ class AlignProcess:
     """``stitching.align`` in a process of its own (daemonic: it ends with the service),
     started ahead of the first job so that a realignment does not wait for Python to start
     and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
-    thread."""
+    thread.
 
-    def __init__(self, nice: int = 0, threads: int | None = None, idle: bool = False) -> None:
+    Under ``SCHED_IDLE`` (``idle``) a job that has no answer after ``idle_timeout_s`` is
+    started again in a process that is only niced, and later jobs stay there: a stream that
+    leaves no core idle would otherwise starve it for minutes (an idle thread gets ~0.3 % of
+    a busy core), and an unprivileged process cannot leave ``SCHED_IDLE``."""
+
+    def __init__(
+        self,
+        nice: int = 0,
+        threads: int | None = None,
+        idle: bool = False,
+        idle_timeout_s: float = 20.0,
+    ) -> None:
         # The thread counts are read as the libraries load, before the child's first line.
         env = {} if threads is None else {v: str(threads) for v in THREAD_VARIABLES}
         self._child = ChildProcess(_align_main, "telestitch-align", nice=nice, idle=idle, env=env)
         self.threads = threads
+        self.idle_timeout_s = idle_timeout_s
+        #: Why the process left SCHED_IDLE (None while it has not).
+        self.fallback: str | None = None
         self._lock = threading.Lock()
 
     @property
@@ -78,12 +92,27 @@ class AlignProcess:
                 log.warning("the alignment process did not start: %s", exc)
 
     def run(self, pairs: list[FramePair], path: str) -> dict[str, Any]:
+        request = AlignRequest(pairs, path)
         with self._lock:
             try:
                 self._ensure()
-                return self._child.call(AlignRequest(pairs, path)).result
-            except ChildFailed as exc:
+                self._child.send(request)
+                if self._child.idle and not self._child.poll(self.idle_timeout_s):
+                    self._leave_idle()
+                    self._child.send(request)
+                return self._child.recv().result
+            except (ChildFailed, OSError) as exc:
                 return {"error": f"the alignment process died: {exc}"}
+
+    def _leave_idle(self) -> None:
+        self.fallback = (
+            f"a realignment had no answer after {self.idle_timeout_s:g} s under SCHED_IDLE: "
+            "the stream leaves no core idle, so the alignment runs niced from now on"
+        )
+        log.warning("%s", self.fallback)
+        self._child.kill()
+        self._child.idle = False
+        self._child.start(self.threads)
 
     def close(self) -> None:
         self._child.stop()

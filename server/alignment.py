@@ -84,6 +84,7 @@ class AlignmentManager:
         nice: int = 0,
         threads: int | None = None,
         idle: bool = False,
+        idle_timeout_s: float = 20.0,
     ) -> None:
         self.state_dir = state_dir
         self.pairer = pairer
@@ -91,7 +92,7 @@ class AlignmentManager:
         self.jobs: OrderedDict[str, RealignJob] = OrderedDict()
         self.current: dict[str, Any] | None = None
         self.notice: str | None = None
-        self._aligner = AlignProcess(nice, threads, idle)
+        self._aligner = AlignProcess(nice, threads, idle, idle_timeout_s)
         self._active: RealignJob | None = None
         self._tasks: set[asyncio.Task] = set()
 
@@ -321,6 +322,7 @@ class AlignmentManager:
                 "pid": pid,
                 "nice": nice_of(pid),
                 "policy": policy_of(pid),
+                "fallback": self._aligner.fallback,
                 "threads": self._aligner.threads,
             },
         }

@@ -68,6 +68,7 @@ class Service:
             nice=settings.align_nice,
             threads=settings.align_threads,
             idle=settings.align_idle,
+            idle_timeout_s=settings.align_idle_timeout_s,
         )
         # The microphone plays a file or the demo on the file cameras' clock: in step with them.
         clock = next((s.clock for s in self.sources if isinstance(s, PyAVSource)), PlaybackClock())

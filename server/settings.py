@@ -101,6 +101,14 @@ class Settings(BaseSettings):
         "core only when the stream leaves one idle, where a niced process still competes "
         "(elsewhere, and when false, align_nice alone)",
     )
+    align_idle_timeout_s: float = Field(
+        20.0,
+        gt=0,
+        le=600,
+        description="A realignment that has no answer after this long under SCHED_IDLE is "
+        "started again niced (align_nice), and the alignment stays niced: the stream leaves "
+        "no core idle",
+    )
     align_nice: int = Field(
         10,
         ge=0,

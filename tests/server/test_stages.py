@@ -5,7 +5,12 @@ through /proc)."""
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import os
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,6 +56,47 @@ def test_the_alignment_process_runs_idle_niced_with_one_thread():
     # numpy's OpenBLAS starts a thread per further core as it loads, unless told otherwise.
     assert counts[1] < counts[None]
     assert os.environ.get("OPENBLAS_NUM_THREADS") == before  # the service's own is untouched
+
+
+@contextlib.contextmanager
+def _every_core_busy() -> Iterator[None]:
+    """A busy loop at the service's own priority on every core, as a stream that leaves no
+    core idle would."""
+    loops = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(os.cpu_count() or 1)
+    ]
+    try:
+        yield
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no SCHED_IDLE on this system")
+def test_an_alignment_starved_under_sched_idle_is_run_again_niced(carpark, tmp_path):
+    """With every core busy the SCHED_IDLE process gets next to nothing; after the timeout
+    the job runs again in a niced process, which answers. (The carpark pair takes over the
+    1 s timeout to align on any machine: the busy loops make it the starvation the fallback
+    is for.)"""
+    aligner = AlignProcess(nice=10, threads=1, idle=True, idle_timeout_s=1.0)
+    aligner.warm()
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as pool, _every_core_busy():
+            job = pool.submit(aligner.run, [carpark], str(tmp_path / "model.npz"))
+            # The niced process then aligns with the cores free again (else ~30 s here).
+            wait_for(lambda: aligner.fallback, 30, "the fallback from SCHED_IDLE", 0.1)
+        result = job.result(timeout=120)
+        assert "error" not in result, result
+        assert (tmp_path / "model.npz").is_file()
+        assert "no answer after 1 s under SCHED_IDLE" in aligner.fallback
+        assert _policies(aligner.pid) == {os.SCHED_OTHER}  # niced from now on
+        assert os.getpriority(os.PRIO_PROCESS, aligner.pid) == min(
+            19, os.getpriority(os.PRIO_PROCESS, 0) + 10
+        )
+    finally:
+        aligner.close()
 
 
 @pytest.mark.slow
