@@ -81,8 +81,15 @@ class AlignProcess:
         return self._child.pid if self._child.alive else None
 
     def _ensure(self) -> None:
-        if not self._child.alive:
+        if self._child.alive:
+            return
+        if not self._child.idle:
             self._child.start(self.threads)
+            return
+        try:
+            self._child.start(self.threads, timeout=self.idle_timeout_s)
+        except ChildFailed as exc:  # starved as it imports, or failed: niced, once more
+            self._leave_idle(f"the alignment process did not start under SCHED_IDLE ({exc})")
 
     def warm(self) -> None:
         with self._lock:
@@ -98,17 +105,17 @@ class AlignProcess:
                 self._ensure()
                 self._child.send(request)
                 if self._child.idle and not self._child.poll(self.idle_timeout_s):
-                    self._leave_idle()
+                    self._leave_idle(
+                        f"a realignment had no answer after {self.idle_timeout_s:g} s under "
+                        "SCHED_IDLE"
+                    )
                     self._child.send(request)
                 return self._child.recv().result
             except (ChildFailed, OSError) as exc:
                 return {"error": f"the alignment process died: {exc}"}
 
-    def _leave_idle(self) -> None:
-        self.fallback = (
-            f"a realignment had no answer after {self.idle_timeout_s:g} s under SCHED_IDLE: "
-            "the stream leaves no core idle, so the alignment runs niced from now on"
-        )
+    def _leave_idle(self, why: str) -> None:
+        self.fallback = f"{why}: the stream leaves no core idle; the alignment runs niced now"
         log.warning("%s", self.fallback)
         self._child.kill()
         self._child.idle = False

@@ -99,6 +99,23 @@ def test_an_alignment_starved_under_sched_idle_is_run_again_niced(carpark, tmp_p
         aligner.close()
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no SCHED_IDLE on this system")
+def test_an_alignment_process_starved_as_it_starts_is_started_niced():
+    """With every core busy the SCHED_IDLE child gets next to no CPU to import Python and
+    OpenCV with (half a second of it on a free core): its start times out after 1 s and the
+    process is started niced instead."""
+    aligner = AlignProcess(nice=10, threads=1, idle=True, idle_timeout_s=1.0)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as pool, _every_core_busy():
+            started = pool.submit(aligner.warm)
+            wait_for(lambda: aligner.fallback, 30, "the fallback from SCHED_IDLE", 0.1)
+        started.result(timeout=60)
+        assert "did not start under SCHED_IDLE" in aligner.fallback
+        assert aligner.pid is not None and _policies(aligner.pid) == {os.SCHED_OTHER}
+    finally:
+        aligner.close()
+
+
 @pytest.mark.slow
 @pytest.mark.browser
 def test_status_and_metrics_give_each_stage_its_cost(tmp_path, carpark_videos):
