@@ -255,20 +255,23 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     start = time.monotonic()
 
     def watch_realign() -> None:
+        """The realignment's progress from its job alone (GET /api/realign/{id}, a small
+        answer): /api/status 20 times a second took ~3 ms of the service's event loop each,
+        in the very window being measured."""
         if job is None or "in_use_s" in realign:
             return
-        status = service.get("/api/status")
-        if status["stitch"]["model_id"] == job.get("id"):
-            realign["in_use_s"] = time.time() - realign["posted_ms"] / 1000
-            realign["process"] = status["alignment"]["process"]  # its policy, nice, threads
-            state = service.get(job["url"])
+        state = service.get(job["url"]) if "url" in job else {"state": "failed"}
+        phases = state.get("phases") or {}
+        if "in_use" in phases:
+            # When the worker swapped the new model in, on the service's clock (this machine's).
+            posted_s = realign["posted_ms"] / 1000
+            realign["in_use_s"] = state["started"] + phases["in_use"] - posted_s
             stats = state.get("stats") or {}
             realign["align_s"] = stats.get("seconds")  # stitching.align
             realign["align_cpu_s"] = stats.get("cpu_seconds")
-            realign["phases"] = state.get("phases") or {}
-            return
-        state = service.get(job["url"]) if "url" in job else {"state": "failed"}
-        if state.get("state") == "failed":
+            realign["phases"] = phases
+            realign["process"] = service.get("/api/status")["alignment"]["process"]
+        elif state.get("state") == "failed":
             realign["in_use_s"] = None
             realign["error"] = state.get("error") or f"HTTP {realign['http']}: {job}"
 
@@ -289,6 +292,7 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     while job is not None and "in_use_s" not in realign and time.monotonic() < deadline:
         watch_realign()  # a realignment still running at the end of the window
         time.sleep(0.05)
+    _check_in_use(service, realign)
     if realign:
         # Every second of the realignment's window must have been shown before it is counted
         # (else its last second is only the part of it before the frames were read).
@@ -371,6 +375,16 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
     if args.soak > 0:
         out["soak"] = _soak(args.soak, service, page, server_pids)
     return out
+
+
+def _check_in_use(service: ServiceUnderTest, realign: dict[str, Any]) -> None:
+    """A model its job says is in use must be the one the worker stitches with."""
+    if realign.get("in_use_s") is None:
+        return
+    model_id = service.get("/api/status")["stitch"]["model_id"]
+    if model_id != realign["id"]:
+        realign["in_use_s"] = None
+        realign["error"] = f"the job said its model was in use, the worker stitches {model_id}"
 
 
 def _browser_frames(before, after, wall: float) -> dict[str, float] | None:
