@@ -57,6 +57,21 @@ def urls(settings: Settings) -> list[str]:
     return [f"{scheme}://{host}:{port}/"]
 
 
+def listening_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to (host, port), as uvicorn binds one (IPv6 when the host has a
+    colon), bound before the service starts: a port in use is then a clear error, not a
+    service that starts its cameras and stitching worker only to stop them again."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         settings = load_settings(args.config, host=args.host, port=args.port)
@@ -67,6 +82,16 @@ def run(args: argparse.Namespace) -> int:
         from .check import run_check
 
         return run_check(settings, config_file=args.config)
+    try:
+        sock = listening_socket(settings.host, settings.port)
+    except OSError as exc:
+        print(
+            f"telestitch serve: cannot listen on {settings.host}:{settings.port}: "
+            f"{exc.strerror or exc} (another telestitch? --port or TELESTITCH_PORT picks "
+            "another port)",
+            file=sys.stderr,
+        )
+        return 1
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
@@ -87,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     cams = f"FF {settings.cameras['ff'].shown}, DF {settings.cameras['df'].shown}"
     print(f"telestitch: {cams}; open {' or '.join(urls(settings))}", flush=True)
     try:
-        server.run()
+        server.run(sockets=[sock])
     except KeyboardInterrupt:  # uvicorn re-raises Ctrl+C after its graceful shutdown
         return 130
     return 0

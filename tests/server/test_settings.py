@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 
@@ -153,6 +154,17 @@ def test_serve_refuses_a_wrong_setting_at_start(tmp_path):
     cfg.write_text('ff = "v4l2:/tmp/video0"\n')
     run = _serve("--config", str(cfg))
     assert run.returncode == 2 and "ff (config file)" in run.stderr
+
+
+def test_serve_on_a_port_in_use_says_so_and_starts_nothing():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = _serve("--host", "127.0.0.1", "--port", str(port))
+    assert run.returncode == 1
+    assert f"cannot listen on 127.0.0.1:{port}: Address already in use" in run.stderr
+    assert "camera" not in run.stderr + run.stdout  # no camera opened only to be closed
 
 
 def test_telestitch_serve_command(tmp_path):
