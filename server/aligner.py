@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .child import Channel, ChildFailed, ChildProcess, reason, serve
+from .child import Channel, ChildFailed, ChildProcess, ChildTimeout, reason, serve
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +88,11 @@ class AlignProcess:
             return
         try:
             self._child.start(self.threads, timeout=self.idle_timeout_s)
-        except ChildFailed as exc:  # starved as it imports, or failed: niced, once more
-            self._leave_idle(f"the alignment process did not start under SCHED_IDLE ({exc})")
+        except ChildTimeout:  # starved as it imports (a child that died says why instead)
+            self._leave_idle(
+                f"the alignment process did not start within {self.idle_timeout_s:g} s under "
+                "SCHED_IDLE"
+            )
 
     def warm(self) -> None:
         with self._lock:

@@ -57,6 +57,10 @@ class ChildFailed(RuntimeError):
     """A child that would not start, died or did not answer in time."""
 
 
+class ChildTimeout(ChildFailed):
+    """A child that is alive but did not start or answer in time."""
+
+
 def reason(exc: BaseException) -> str:
     """An exception as a message can carry it: its type and its text."""
     return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
@@ -222,7 +226,7 @@ class ChildProcess:
                 raise ChildFailed(message.error)
             if on_message is not None:
                 on_message(message)
-        raise ChildFailed(f"{self.name} did not start within {timeout:.0f} s")
+        raise ChildTimeout(f"{self.name} did not start within {timeout:.0f} s")
 
     def _live_channel(self) -> Channel:
         if self._channel is None:
@@ -253,7 +257,7 @@ class ChildProcess:
         except OSError:
             raise ChildFailed(f"{self.name} has gone (code {self.exitcode})") from None
         if timeout is not None and not self.poll(timeout):
-            raise ChildFailed(f"{self.name} did not answer within {timeout:.0f} s")
+            raise ChildTimeout(f"{self.name} did not answer within {timeout:.0f} s")
         return self.recv()
 
     def stop(self) -> None:

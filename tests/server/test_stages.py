@@ -110,7 +110,7 @@ def test_an_alignment_process_starved_as_it_starts_is_started_niced():
             started = pool.submit(aligner.warm)
             wait_for(lambda: aligner.fallback, 30, "the fallback from SCHED_IDLE", 0.1)
         started.result(timeout=60)
-        assert "did not start under SCHED_IDLE" in aligner.fallback
+        assert "did not start within 1 s under SCHED_IDLE" in aligner.fallback
         assert aligner.pid is not None and _policies(aligner.pid) == {os.SCHED_OTHER}
     finally:
         aligner.close()
