@@ -29,6 +29,15 @@ log = logging.getLogger(__name__)
 
 #: The thread-pool sizes of numpy's BLAS and of OpenMP, set in the alignment process.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+#: glibc's malloc keeps the alignment's large arrays' memory from job to job instead of
+#: unmapping it: a demo alignment took ~31 000 page faults (~120 MB of pages the kernel
+#: zeroes, memory traffic beside the stream) each time, and 300 so; its CPU fell by 3-5 %,
+#: its RSS grew from 103 to 130 MB. Other allocators ignore the variables.
+MALLOC_VARIABLES = {
+    "MALLOC_MMAP_THRESHOLD_": str(1 << 30),
+    "MALLOC_TRIM_THRESHOLD_": str(1 << 32),
+    "MALLOC_TOP_PAD_": str(256 << 20),
+}
 FramePair = tuple[np.ndarray, np.ndarray]
 
 
@@ -68,7 +77,9 @@ class AlignProcess:
         idle_timeout_s: float = 20.0,
     ) -> None:
         # The thread counts are read as the libraries load, before the child's first line.
-        env = {} if threads is None else {v: str(threads) for v in THREAD_VARIABLES}
+        env = dict(MALLOC_VARIABLES)
+        if threads is not None:
+            env.update({v: str(threads) for v in THREAD_VARIABLES})
         self._child = ChildProcess(_align_main, "telestitch-align", nice=nice, idle=idle, env=env)
         self.threads = threads
         self.idle_timeout_s = idle_timeout_s

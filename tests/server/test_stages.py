@@ -51,11 +51,14 @@ def test_the_alignment_process_runs_idle_niced_with_one_thread():
             counts[threads] = _threads(pid)
             if threads == 1:
                 assert b"OPENBLAS_NUM_THREADS=1" in _environ(pid)
+            # malloc keeps the large arrays' memory from job to job
+            assert b"MALLOC_MMAP_THRESHOLD_=1073741824" in _environ(pid)
         finally:
             aligner.close()
     # numpy's OpenBLAS starts a thread per further core as it loads, unless told otherwise.
     assert counts[1] < counts[None]
     assert os.environ.get("OPENBLAS_NUM_THREADS") == before  # the service's own is untouched
+    assert "MALLOC_MMAP_THRESHOLD_" not in os.environ
 
 
 @contextlib.contextmanager
