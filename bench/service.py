@@ -13,21 +13,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-HZ = os.sysconf("SC_CLK_TCK")
-
-
-def _stat(pid: int) -> list[str] | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
+from server import procfs
 
 
 def process_tree(root: int) -> list[int]:
     parents: dict[int, list[int]] = {}
     for entry in os.listdir("/proc"):
-        if entry.isdigit() and (st := _stat(int(entry))) is not None:
+        if entry.isdigit() and (st := procfs.stat_fields(int(entry))) is not None:
             parents.setdefault(int(st[1]), []).append(int(entry))
     out, todo = [], [root]
     while todo:
@@ -38,12 +30,7 @@ def process_tree(root: int) -> list[int]:
 
 
 def cpu_seconds(pids: list[int]) -> dict[int, float]:
-    out = {}
-    for pid in pids:
-        st = _stat(pid)
-        if st is not None:
-            out[pid] = (int(st[11]) + int(st[12])) / HZ
-    return out
+    return {pid: s for pid in pids if (s := procfs.cpu_seconds(pid)) is not None}
 
 
 def rss_mb(pids: list[int]) -> float:

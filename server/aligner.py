@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .child import Channel, ChildFailed, ChildProcess, ChildTimeout, reason, serve
+from .procfs import cpu_seconds
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,9 @@ MALLOC_VARIABLES = {
     "MALLOC_TRIM_THRESHOLD_": str(1 << 32),
     "MALLOC_TOP_PAD_": str(256 << 20),
 }
+#: A SCHED_IDLE alignment that gets under this share of a core is starved, not slow: beside
+#: a busy stream and its browser it got 25-50 %, beside a busy loop on every core ~0.3 %.
+STARVED_SHARE = 0.1
 FramePair = tuple[np.ndarray, np.ndarray]
 
 
@@ -64,10 +68,11 @@ class AlignProcess:
     and import OpenCV; restarted if it dies. ``warm`` and ``run`` block: call them in a
     thread.
 
-    Under ``SCHED_IDLE`` (``idle``) a job that has no answer after ``idle_timeout_s`` is
-    started again in a process that is only niced, and later jobs stay there: a stream that
-    leaves no core idle would otherwise starve it for minutes (an idle thread gets ~0.3 % of
-    a busy core), and an unprivileged process cannot leave ``SCHED_IDLE``."""
+    Under ``SCHED_IDLE`` (``idle``) a job whose process got under STARVED_SHARE of a core
+    for ``idle_timeout_s`` is started again in a process that is only niced, and later jobs
+    stay there: a stream that leaves no core idle would otherwise starve it for minutes (an
+    idle thread gets ~0.3 % of a busy core), and an unprivileged process cannot leave
+    ``SCHED_IDLE``. A long job that gets its share (many frame pairs) goes on."""
 
     def __init__(
         self,
@@ -118,15 +123,29 @@ class AlignProcess:
             try:
                 self._ensure()
                 self._child.send(request)
-                if self._child.idle and not self._child.poll(self.idle_timeout_s):
+                if self._child.idle and not self._answered_unstarved():
                     self._leave_idle(
-                        f"a realignment had no answer after {self.idle_timeout_s:g} s under "
-                        "SCHED_IDLE"
+                        f"a realignment got under {STARVED_SHARE:.0%} of a core for "
+                        f"{self.idle_timeout_s:g} s under SCHED_IDLE"
                     )
                     self._child.send(request)
                 return self._child.recv().result
             except (ChildFailed, OSError) as exc:
                 return {"error": f"the alignment process died: {exc}"}
+
+    def _answered_unstarved(self) -> bool:
+        """Wait for the answer to the job sent; False as soon as the process got under
+        STARVED_SHARE of a core over ``idle_timeout_s`` without answering."""
+        pid = self._child.pid
+        while True:
+            before = None if pid is None else cpu_seconds(pid)
+            if self._child.poll(self.idle_timeout_s):
+                return True
+            after = None if pid is None else cpu_seconds(pid)
+            if before is None or after is None:
+                return False  # no /proc to tell: the answer is overdue all the same
+            if after - before < STARVED_SHARE * self.idle_timeout_s:
+                return False
 
     def _leave_idle(self, why: str) -> None:
         self.fallback = f"{why}: the stream leaves no core idle; the alignment runs niced now"

@@ -105,9 +105,9 @@ class Settings(BaseSettings):
         20.0,
         gt=0,
         le=600,
-        description="A realignment that has no answer after this long under SCHED_IDLE is "
-        "started again niced (align_nice), and the alignment stays niced: the stream leaves "
-        "no core idle",
+        description="A realignment whose SCHED_IDLE process gets under a tenth of a core for "
+        "this long (or that does not start within it) is started again niced (align_nice), "
+        "and the alignment stays niced: the stream leaves no core idle",
     )
     align_nice: int = Field(
         10,

@@ -80,9 +80,7 @@ def _every_core_busy() -> Iterator[None]:
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no SCHED_IDLE on this system")
 def test_an_alignment_starved_under_sched_idle_is_run_again_niced(carpark, tmp_path):
     """With every core busy the SCHED_IDLE process gets next to nothing; after the timeout
-    the job runs again in a niced process, which answers. (The carpark pair takes over the
-    1 s timeout to align on any machine: the busy loops make it the starvation the fallback
-    is for.)"""
+    the job runs again in a niced process, which answers."""
     aligner = AlignProcess(nice=10, threads=1, idle=True, idle_timeout_s=1.0)
     aligner.warm()
     try:
@@ -93,11 +91,27 @@ def test_an_alignment_starved_under_sched_idle_is_run_again_niced(carpark, tmp_p
         result = job.result(timeout=120)
         assert "error" not in result, result
         assert (tmp_path / "model.npz").is_file()
-        assert "no answer after 1 s under SCHED_IDLE" in aligner.fallback
+        assert "got under 10% of a core for 1 s under SCHED_IDLE" in aligner.fallback
         assert _policies(aligner.pid) == {os.SCHED_OTHER}  # niced from now on
         assert os.getpriority(os.PRIO_PROCESS, aligner.pid) == min(
             19, os.getpriority(os.PRIO_PROCESS, 0) + 10
         )
+    finally:
+        aligner.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no SCHED_IDLE on this system")
+def test_an_alignment_longer_than_the_timeout_that_gets_a_core_stays_idle(carpark, tmp_path):
+    """Slow is not starved: the carpark pair takes over the 0.3 s timeout to align, on a
+    core nothing else wants, and its process stays under SCHED_IDLE."""
+    aligner = AlignProcess(nice=10, threads=1, idle=True, idle_timeout_s=0.3)
+    aligner.warm()
+    try:
+        result = aligner.run([carpark], str(tmp_path / "model.npz"))
+        assert "error" not in result, result
+        assert result["stats"]["seconds"] > 0.3  # the timeout passed while it aligned
+        assert aligner.fallback is None
+        assert _policies(aligner.pid) == {os.SCHED_IDLE}
     finally:
         aligner.close()
 
