@@ -270,7 +270,6 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
             realign["align_s"] = stats.get("seconds")  # stitching.align
             realign["align_cpu_s"] = stats.get("cpu_seconds")
             realign["phases"] = phases
-            realign["process"] = service.get("/api/status")["alignment"]["process"]
         elif state.get("state") == "failed":
             realign["in_use_s"] = None
             realign["error"] = state.get("error") or f"HTTP {realign['http']}: {job}"
@@ -378,10 +377,13 @@ def _measure(args, service: ServiceUnderTest, browser) -> dict[str, Any]:
 
 
 def _check_in_use(service: ServiceUnderTest, realign: dict[str, Any]) -> None:
-    """A model its job says is in use must be the one the worker stitches with."""
+    """After the realignment: a model its job says is in use must be the one the worker
+    stitches with; and how the alignment process ran (its policy, nice, threads)."""
     if realign.get("in_use_s") is None:
         return
-    model_id = service.get("/api/status")["stitch"]["model_id"]
+    status = service.get("/api/status")
+    realign["process"] = status["alignment"]["process"]
+    model_id = status["stitch"]["model_id"]
     if model_id != realign["id"]:
         realign["in_use_s"] = None
         realign["error"] = f"the job said its model was in use, the worker stitches {model_id}"
