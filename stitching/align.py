@@ -41,7 +41,9 @@ class Aligner:
     """The stages of the alignment, each swappable: features and matching, inlier selection
     (with a lens-model consensus for pairs whose true matches are too few for it), the warp
     (global DLT + Moving DLT + integration), densification. ``refinements`` is the number of
-    densify-and-refit rounds after the first warp."""
+    densify-and-refit rounds after the first warp: one, since the guided re-match and the lens
+    prior bring the first warp within the flow's reach; a second round costs 0.3-0.4 s a pair
+    and made no rig more accurate (``bench align``)."""
 
     matcher: SiftMatcher = field(default_factory=SiftMatcher)
     inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
@@ -52,7 +54,7 @@ class Aligner:
     #: Default: a PrewarpMatcher on ``matcher``.
     rematcher: PrewarpMatcher | None = None
     rematch_rounds: int = 1
-    refinements: int = 2
+    refinements: int = 1
     #: Folds of the spatially blocked cross-validation behind stats["holdout_px"].
     holdout_folds: int = 5
     #: Side (DF px) of the square blocks that the folds hold out whole.

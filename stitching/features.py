@@ -38,10 +38,13 @@ class SiftMatcher:
     """SIFT keypoints (OpenCV main module), Lowe's ratio test and a mutual-nearest check.
 
     Descriptor distances are one float32 GEMM (||a||^2 + ||b||^2 - 2 a.b), which on one core
-    beats a brute-force matcher run twice for the mutual check.
+    beats a brute-force matcher run twice for the mutual check. ``max_features`` keeps the
+    strongest responses: the descriptors, not the pyramid, are most of SIFT's cost (0.12 of
+    0.20 s for 4000 in a 640x480 image, on one core), and past the first warp the dense flow
+    supplies the correspondences, so 2500 align as accurately as 4000 (``bench align``).
     """
 
-    def __init__(self, max_features: int = 4000, ratio: float = 0.8, contrast: float = 0.02):
+    def __init__(self, max_features: int = 2500, ratio: float = 0.8, contrast: float = 0.02):
         self.max_features = max_features
         self.ratio = ratio
         self.contrast = contrast
