@@ -43,7 +43,8 @@ class Aligner:
     (global DLT + Moving DLT + integration), densification. ``refinements`` is the number of
     densify-and-refit rounds after the first warp: one, since the guided re-match and the lens
     prior bring the first warp within the flow's reach; a second round costs 0.3-0.4 s a pair
-    and made no rig more accurate (``bench align``)."""
+    and kept no more of ``bench align``'s 75 runs within its accuracy bounds (40 against 40
+    under OpenCV 4.12, 39 against 42 under 5.1)."""
 
     matcher: SiftMatcher = field(default_factory=SiftMatcher)
     inliers: MultiHomographyInliers = field(default_factory=MultiHomographyInliers)
