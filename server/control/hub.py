@@ -39,6 +39,8 @@ from .view import VideoView
 log = logging.getLogger(__name__)
 
 CONTROL_HZ = 50.0
+#: A control loop this late (s) has stalled: see ``ControlHub._loop_ran``.
+STALL_S = 0.05
 STATE_HZ = 10.0
 #: Messages per second a client may send (bursts up to ``RATE_BURST``) before being refused.
 RATE_PER_S = 60.0
@@ -84,6 +86,7 @@ class ControlHub:
         self.holder: str | None = None
         self._ids = itertools.count(1)
         self._last_heard = 0.0  # monotonic time of the holder's last message
+        self._stalled = 0.0  # seconds the control loop stalled since then (see _loop_ran)
         self._drive: tuple[float, float] = (0.0, 0.0)  # wanted by the holder (limited)
         self._drive_at = 0.0  # monotonic time of the drive that set ``_drive``
         self.goal: Goal | None = None
@@ -204,7 +207,7 @@ class ControlHub:
             return
         if self.holder != client.id:
             raise ProtocolError("not_driver", self._not_driver_reason(client), msg.type)
-        self._last_heard = now
+        self._heard(now)
         if isinstance(msg, Heartbeat):
             return
         refusal = self.refusal()
@@ -293,7 +296,7 @@ class ControlHub:
                 old.send(ProtocolError("taken", reason, "take").reply())
         if self.holder != client.id:
             self.holder = client.id
-            self._last_heard = time.monotonic()
+            self._heard(time.monotonic())
             self._drive = (0.0, 0.0)
             log.info("control: %s drives", client.id)
         self._broadcast()
@@ -352,12 +355,14 @@ class ControlHub:
         self._tick = now
         s = self.settings
         moving = self._command != (0.0, 0.0) or self.goal is not None or self._drive != (0, 0)
-        if self.holder is not None and now - self._last_heard > s.deadman_s:
+        if self.holder is not None and now - self._last_heard - self._stalled > s.deadman_s:
             if moving:
                 log.info(
-                    "control: no word from %s for %.0f ms: stopping",
+                    "control: no word from %s for %.0f ms (%.0f ms of it the loop stalled): "
+                    "stopping",
                     self.holder,
                     (now - self._last_heard) * 1000,
+                    self._stalled * 1000,
                 )
                 self._halt("silence")
             return
@@ -378,11 +383,28 @@ class ControlHub:
             self._command = cmd
             self.driver.command(*cmd)
 
+    def _heard(self, now: float) -> None:
+        self._last_heard = now
+        self._stalled = 0.0
+
+    def _loop_ran(self, now: float) -> None:
+        """Note a run of the control loop at ``now`` (monotonic s), for the watchdog and the
+        silence deadman. A stall of the event loop is not the driver's silence: what the
+        driver sent meanwhile still waits unread in its socket, and the first step after the
+        stall runs before it is read. So a stall of over ``STALL_S`` extends the holder's
+        silence limit by its length, by at most ``deadman_s`` in all: a silent driver still
+        loses motion within 2 x ``deadman_s`` (and a stall of ``deadman_s`` itself is the
+        watchdog's to stop)."""
+        late = now - self._beat - 1.0 / CONTROL_HZ
+        if late > STALL_S:
+            self._stalled = min(self._stalled + late, self.settings.deadman_s)
+        self._beat = now
+
     async def _control_loop(self) -> None:
         period = 1.0 / CONTROL_HZ
         while True:
             await asyncio.sleep(period)
-            self._beat = time.monotonic()
+            self._loop_ran(time.monotonic())
             try:
                 self._step(time.monotonic())
             except Exception:  # a bug here must not leave the robot driving

@@ -154,6 +154,37 @@ def test_silence_and_a_closed_socket_stop_the_robot():
     assert hub.driver.speeds == (0.0, 0.0) and hub.holder is None
 
 
+def test_a_stall_of_the_loop_is_not_the_drivers_silence():
+    """A stall of the server's event loop leaves the driver's heartbeats unread in the socket:
+    the step after it must not end the goal for silence. A driver silent for real still loses
+    the goal within 2 x ``deadman_s`` however the loop stalls, and small lateness of the loop
+    earns no credit."""
+    hub = with_view(make_hub(deadman_s=0.3))
+    c = hub.connect(None)
+    send(hub, c, type="take")
+    send(hub, c, type="goto", u=300, v=500)
+    send(hub, c, type="heartbeat")
+    heard = hub._last_heard
+    hub._loop_ran(heard + 0.02)
+    hub._loop_ran(heard + 0.28)  # the loop stalled for a quarter second
+    hub._step(heard + 0.35)
+    assert hub.goal is not None, hub.goal_result  # the heartbeats are still unread
+    hub._loop_ran(heard + 0.55)
+    hub._loop_ran(heard + 0.90)  # stalls beyond the cap earn nothing more
+    hub._step(heard + 0.59)
+    assert hub.goal is not None
+    hub._step(heard + 0.61)
+    assert hub.goal is None and hub.goal_result == "stopped: silence"
+
+    hub._tick = time.monotonic() - 0.05
+    send(hub, c, type="goto", u=300, v=500)
+    heard = hub._last_heard
+    for k in range(1, 20):  # a loop 40 ms late on every run has not stalled
+        hub._loop_ran(heard + k * 0.06)
+    hub._step(heard + 0.31)
+    assert hub.goal is None and hub.goal_result == "stopped: silence"
+
+
 def test_stop_and_release_are_never_rate_limited():
     hub = make_hub()
     c = hub.connect(None)

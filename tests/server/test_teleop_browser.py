@@ -266,7 +266,7 @@ def test_tap_to_go_reaches_the_floor_point(server, opened):
         "the robot to end the tap-to-go goal",
     )
     # Reached, not stopped on the way (that says why: "stopped: silence", "stopped: blind"...).
-    assert r["goal_result"] == "reached", (r["goal_result"], r["last_stop"])
+    assert r["goal_result"] == "reached", (r["goal_result"], r["last_stop"], server.log_tail(20))
     pose = np.array([r["pose"]["x"], r["pose"]["y"]])
     miss = float(np.linalg.norm(pose - expected))
     travelled = float(np.linalg.norm(pose - [x0, y0]))
