@@ -184,6 +184,37 @@ class KannalaBrandtFisheye(FramedLens):
         poly = t2 * (3 * self.k1 + t2 * (5 * self.k2 + t2 * (7 * self.k3 + t2 * 9 * self.k4)))
         return FISHEYE_MAPPINGS[self.mapping][1](t) + poly
 
+    def _theta_of(self, rho: np.ndarray) -> np.ndarray:
+        """theta in [0, theta_max] with m(theta) = rho, for 1-D ``rho`` <= m(theta_max) (m
+        grows there): Newton's method, safeguarded by bisection. Each value is iterated only
+        until it is solved to 1e-11 px (quadratic convergence: a handful of steps), so the
+        cost follows the pixels still unsolved, not a fixed count over the whole frame."""
+        solved = np.empty_like(rho)
+        todo = np.arange(len(rho))
+        t = np.clip(rho, 0.0, self.theta_max)
+        lo, hi = np.zeros_like(rho), np.full_like(rho, self.theta_max)
+        for _ in range(60):
+            e = self._m(t) - rho
+            done = np.abs(e) * self.fx < 1e-11
+            if done.any():
+                solved[todo[done]] = t[done]
+                keep = ~done
+                todo, t, rho, lo, hi, e = (
+                    todo[keep],
+                    t[keep],
+                    rho[keep],
+                    lo[keep],
+                    hi[keep],
+                    e[keep],
+                )
+                if not len(todo):
+                    return solved
+            lo, hi = np.where(e < 0, t, lo), np.where(e >= 0, t, hi)
+            step = t - e / np.maximum(self._dm(t), 1e-9)
+            t = np.where((step > lo) & (step < hi), step, 0.5 * (lo + hi))
+        solved[todo] = t
+        return solved
+
     def project_raw(self, dirs):
         """(x, y, in_fov, theta): pixel coordinates even outside the frame."""
         dx, dy, theta, rho = _polar(dirs)
@@ -196,24 +227,20 @@ class KannalaBrandtFisheye(FramedLens):
         )
 
     def unproject(self, pixels) -> tuple[np.ndarray, np.ndarray]:
-        """Unit rays of ``(..., 2)`` pixels: m(theta) = |normalised offset| solved by a
-        safeguarded Newton iteration on [0, theta_max] (m grows there); mask False outside
-        the image circle or the frame."""
+        """Unit rays of ``(..., 2)`` pixels: m(theta) = |normalised offset| solved by
+        :meth:`_theta_of`; mask False outside the image circle or the frame."""
         p = _float(pixels)
         ux = (p[..., 0].astype(np.float64) - self.cx) / self.fx
         uy = (p[..., 1].astype(np.float64) - self.cy) / self.fy
         rho = np.sqrt(ux * ux + uy * uy)
-        lo, hi = np.zeros_like(rho), np.full_like(rho, self.theta_max)
-        t = np.clip(rho, 0.0, self.theta_max)
-        for _ in range(60):
-            e = self._m(t) - rho
-            lo, hi = np.where(e < 0, t, lo), np.where(e >= 0, t, hi)
-            step = t - e / np.maximum(self._dm(t), 1e-9)
-            t = np.where((step > lo) & (step < hi), step, 0.5 * (lo + hi))
+        inside = rho <= self._m(np.array(self.theta_max)) + 1e-12
+        # Beyond the image circle the iteration would end at the rim: theta_max.
+        t = np.full_like(rho, self.theta_max)
+        t[inside] = self._theta_of(rho[inside])
         valid = (np.abs(self._m(t) - rho) * self.fx < 1e-9) & _in_frame(
             p[..., 0], p[..., 1], self.width, self.height
         )
-        valid &= rho <= self._m(np.array(self.theta_max)) + 1e-12
+        valid &= inside
         safe = np.where(rho > 0, rho, 1.0)
         s = np.sin(t) / safe
         rays = np.stack([ux * s, uy * s, np.cos(t)], axis=-1)

@@ -209,15 +209,8 @@ class RadialTangentialLens(FramedLens):
             x = (xd - 2 * self.p1 * x * y - self.p2 * (r2 + 2 * x * x)) / q
             y = (yd - self.p1 * (r2 + 2 * y * y) - 2 * self.p2 * x * y) / q
             x, y = _clip_radius(x, y, self.r_max)
-        for _ in range(30):
-            fx, fy = self._distort(x, y)
-            ex, ey = fx - xd, fy - yd
-            (a, b), (c, d) = self._jacobian(x, y)
-            det = a * d - b * c
-            det = np.where(np.abs(det) > 1e-12, det, 1e-12)
-            x, y = _clip_radius(
-                x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det, self.r_max
-            )
+        x, y = self._newton(x.ravel(), y.ravel(), xd.ravel(), yd.ravel())
+        x, y = x.reshape(xd.shape), y.reshape(xd.shape)
         fx, fy = self._distort(x, y)
         converged = np.hypot(fx - xd, fy - yd) * max(self.fx, self.fy) < 1e-9
         valid = (
@@ -228,6 +221,29 @@ class RadialTangentialLens(FramedLens):
         norm = np.sqrt(x * x + y * y + 1.0)
         rays = np.stack([x / norm, y / norm, 1.0 / norm], axis=-1)
         return rays.astype(_float(pixels).dtype), valid
+
+    def _newton(self, x, y, xd, yd):
+        """Undistorted (x, y) with distort(x, y) = (xd, yd), 1-D, from the start (x, y):
+        Newton's method with the analytic 2x2 Jacobian, clipped to ``r_max``. Each point is
+        iterated only until it is solved to 1e-11 px (quadratic convergence: a handful of
+        steps), so the cost follows the points still unsolved; the rest get 30 steps."""
+        tolerance = 1e-11 / max(self.fx, self.fy)
+        x, y = x.copy(), y.copy()
+        todo = np.arange(len(x))
+        for _ in range(30):
+            fx, fy = self._distort(x[todo], y[todo])
+            ex, ey = fx - xd[todo], fy - yd[todo]
+            keep = np.hypot(ex, ey) >= tolerance
+            todo, ex, ey = todo[keep], ex[keep], ey[keep]
+            if not len(todo):
+                break
+            (a, b), (c, d) = self._jacobian(x[todo], y[todo])
+            det = a * d - b * c
+            det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+            x[todo], y[todo] = _clip_radius(
+                x[todo] - (d * ex - b * ey) / det, y[todo] - (a * ey - c * ex) / det, self.r_max
+            )
+        return x, y
 
     def _jacobian(self, x, y):
         """d(x_d, y_d) / d(x, y), elementwise: ((dxd/dx, dxd/dy), (dyd/dx, dyd/dy))."""
