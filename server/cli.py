@@ -7,6 +7,7 @@ import sys
 
 from bench import align as bench_align
 from bench import drive as bench_drive
+from bench import encode as bench_encode
 from bench import safety as bench_safety
 from bench import serve as bench_serve
 from bench import stitch as bench_stitch
@@ -32,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_stitch.add_command(bench)
     bench_drive.add_command(bench)
     bench_serve.add_command(bench)
+    bench_encode.add_command(bench)
     bench_safety.add_command(bench)
     serve_command.add_command(sub)
     ground_command.add_command(sub)
