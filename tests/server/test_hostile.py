@@ -72,9 +72,16 @@ async def next_of(ws, kind: str, timeout: float = 10) -> dict:
             return msg
 
 
+async def connect(server):
+    """A control socket that buffers what it has not read yet, as a browser does: with
+    websockets' bounded queue, a socket that stops reading stops its TCP reads too, and its
+    close() then waits out the 10 s close timeout for a close frame it never reads."""
+    return await websockets.connect(ws_url(server), max_queue=None)
+
+
 async def driver(server):
     """A control socket that holds control (with the token)."""
-    ws = await websockets.connect(ws_url(server))
+    ws = await connect(server)
     await ws.send(json.dumps({"type": "auth", "token": TOKEN}))
     await next_of(ws, "hello")
     await ws.send(json.dumps({"type": "take"}))
@@ -283,9 +290,9 @@ def test_control_sockets_are_capped_per_address(server):
         opened = []
         try:
             for _ in range(6):
-                opened.append(await websockets.connect(ws_url(server)))
+                opened.append(await connect(server))
             with pytest.raises(websockets.InvalidStatus) as refused:
-                await websockets.connect(ws_url(server))
+                await connect(server)
             return refused.value.response.status_code
         finally:
             for ws in opened:
@@ -347,7 +354,7 @@ def test_a_flood_of_drives_then_stop_stops_at_once(server):
 def test_a_paused_driver_loses_control_to_a_token_holder(server):
     async def scenario() -> None:
         paused = await driver(server)
-        other = await websockets.connect(ws_url(server))
+        other = await connect(server)
         try:
             await other.send(json.dumps({"type": "auth", "token": TOKEN}))
             await next_of(other, "hello")
@@ -358,11 +365,15 @@ def test_a_paused_driver_loses_control_to_a_token_holder(server):
             while taken is None and time.monotonic() < deadline:
                 await asyncio.sleep(0.3)
                 await other.send(json.dumps({"type": "take"}))
-                msg = json.loads(await asyncio.wait_for(other.recv(), 10))
-                while msg["type"] not in ("state", "error"):
+                # Up to this take's answer: a refusal, or the state that says we drive.
+                while True:
                     msg = json.loads(await asyncio.wait_for(other.recv(), 10))
-                if msg["type"] == "state" and msg["driving"]:
-                    taken = msg
+                    if msg["type"] == "state" and msg["driving"]:
+                        taken = msg
+                        break
+                    if msg["type"] == "error":
+                        assert msg["error"] == "held", msg
+                        break
             assert taken is not None, "the silent driver kept control"
             assert (await next_of(paused, "error"))["error"] == "taken"
         finally:
