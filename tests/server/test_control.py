@@ -134,13 +134,20 @@ def test_a_drive_expires_after_the_deadman_unless_another_drive_renews_it():
     assert hub.driver.speeds != (0.0, 0.0)
 
 
-def test_silence_and_a_closed_socket_stop_the_robot():
-    """A tap-to-go goal lives on heartbeats; no word at all for ``deadman_s`` ends it."""
+def heading_for_a_goal():
+    """A hub (deadman 0.3 s) whose one client drives towards a tap-to-go goal, its last
+    message a heartbeat: (hub, client)."""
     hub = with_view(make_hub(deadman_s=0.3))
     c = hub.connect(None)
     send(hub, c, type="take")
     send(hub, c, type="goto", u=300, v=500)
     send(hub, c, type="heartbeat")
+    return hub, c
+
+
+def test_silence_and_a_closed_socket_stop_the_robot():
+    """A tap-to-go goal lives on heartbeats; no word at all for ``deadman_s`` ends it."""
+    hub, c = heading_for_a_goal()
     heard = hub._last_heard
     hub._step(heard + 0.2)
     assert hub.goal is not None and hub.driver.speeds != (0.0, 0.0)
@@ -159,11 +166,7 @@ def test_a_stall_of_the_loop_is_not_the_drivers_silence():
     the step after it must not end the goal for silence. A driver silent for real still loses
     the goal within 2 x ``deadman_s`` however the loop stalls, and small lateness of the loop
     earns no credit."""
-    hub = with_view(make_hub(deadman_s=0.3))
-    c = hub.connect(None)
-    send(hub, c, type="take")
-    send(hub, c, type="goto", u=300, v=500)
-    send(hub, c, type="heartbeat")
+    hub, c = heading_for_a_goal()
     heard = hub._last_heard
     hub._loop_ran(heard + 0.02)
     hub._loop_ran(heard + 0.28)  # the loop stalled for a quarter second
