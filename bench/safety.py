@@ -96,7 +96,9 @@ async def _next(ws, kind: str) -> dict[str, Any]:
 async def _driving(svc: SafetyService):
     import websockets
 
-    ws = await websockets.connect(svc.ws_url)
+    # Unbounded, as a browser buffers: with a full bounded queue websockets stops reading,
+    # and close() waits out its 10 s timeout for a close frame it never reads.
+    ws = await websockets.connect(svc.ws_url, max_queue=None)
     await ws.send(json.dumps({"type": "auth", "token": TOKEN}))
     await _next(ws, "hello")
     await ws.send(json.dumps({"type": "take"}))
