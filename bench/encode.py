@@ -39,21 +39,29 @@ def fdf_frames(rig_name: str, frames: int, max_size: tuple[int, int]) -> list[np
     ]
 
 
-def encode(
-    encoder, frames: list[np.ndarray], clean: list[np.ndarray]
-) -> tuple[float, float, float]:
-    """(CPU ms a frame, Mbit/s, PSNR dB against ``clean``) of ``encoder`` on ``frames``."""
+def sent(encoder, frames):
+    """What ``encoder`` makes of each BGR frame, called as an aiortc sender calls it (frames
+    at FPS on the 90 kHz RTP clock): (the encoded frame, depayloaded; the encoding thread's CPU
+    seconds) per frame."""
     from aiortc.codecs import vpx
 
-    decoder = av.CodecContext.create("libvpx", "r")
-    cpu, bits, psnr = 0.0, 0, []
     for i, image in enumerate(frames):
         frame = av.VideoFrame.from_ndarray(image, format="bgr24")
         frame.pts, frame.time_base = i * 90000 // FPS, fractions.Fraction(1, 90000)
         started = time.thread_time()
         payloads, _ = encoder.encode(frame)
-        cpu += time.thread_time() - started
-        data = b"".join(vpx.vp8_depayload(p) for p in payloads)
+        cpu = time.thread_time() - started
+        yield b"".join(vpx.vp8_depayload(p) for p in payloads), cpu
+
+
+def encode(
+    encoder, frames: list[np.ndarray], clean: list[np.ndarray]
+) -> tuple[float, float, float]:
+    """(CPU ms a frame, Mbit/s, PSNR dB against ``clean``) of ``encoder`` on ``frames``."""
+    decoder = av.CodecContext.create("libvpx", "r")
+    cpu, bits, psnr = 0.0, 0, []
+    for i, (data, seconds) in enumerate(sent(encoder, frames)):
+        cpu += seconds
         bits += 8 * len(data)
         for out in decoder.decode(av.Packet(data)):
             if i >= FPS:

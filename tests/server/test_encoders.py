@@ -17,6 +17,7 @@ from aiortc import rtcrtpsender
 from aiortc.codecs import h264, vpx
 from aiortc.rtcrtpparameters import RTCRtpCodecParameters
 
+from bench.encode import sent
 from server import aiortc_shim
 from server.settings import Settings
 
@@ -69,17 +70,12 @@ def test_bitrates_are_aiortc_s_and_configured_once(configure):
 
 def _vp8_stream(encoder, image, frames: int = 6) -> tuple[list[bytes], list[av.VideoFrame]]:
     """The encoded frames ``encoder`` makes of 640x480 views of ``image`` panning right by 2 px
-    a frame (depayloaded), and libvpx's decoding of them."""
+    a frame (depayloaded; ``bench encode``'s sender loop), and libvpx's decoding of them."""
     decoder = av.CodecContext.create("libvpx", "r")
     wide = cv2.resize(image, (640 + 2 * frames, 480))
-    encoded, decoded = [], []
-    for i in range(frames):
-        view = np.ascontiguousarray(wide[:, 2 * i : 2 * i + 640])
-        frame = av.VideoFrame.from_ndarray(view, format="bgr24")
-        frame.pts, frame.time_base = i * 3000, fractions.Fraction(1, 90000)
-        payloads, _ = encoder.encode(frame)
-        encoded.append(b"".join(vpx.vp8_depayload(p) for p in payloads))
-        decoded += decoder.decode(av.Packet(encoded[-1]))
+    views = [np.ascontiguousarray(wide[:, 2 * i : 2 * i + 640]) for i in range(frames)]
+    encoded = [data for data, _ in sent(encoder, views)]
+    decoded = [f for data in encoded for f in decoder.decode(av.Packet(data))]
     return encoded, decoded
 
 
