@@ -199,14 +199,7 @@ class KannalaBrandtFisheye(FramedLens):
             if done.any():
                 solved[todo[done]] = t[done]
                 keep = ~done
-                todo, t, rho, lo, hi, e = (
-                    todo[keep],
-                    t[keep],
-                    rho[keep],
-                    lo[keep],
-                    hi[keep],
-                    e[keep],
-                )
+                todo, t, rho, lo, hi, e = (a[keep] for a in (todo, t, rho, lo, hi, e))
                 if not len(todo):
                     return solved
             lo, hi = np.where(e < 0, t, lo), np.where(e >= 0, t, hi)
