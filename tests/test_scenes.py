@@ -13,6 +13,7 @@ import pytest
 from stitching.scenes import (
     RIGS,
     Box,
+    CameraResponse,
     Pose,
     Renderer,
     Rig,
@@ -382,6 +383,23 @@ def test_noise_and_gain(pairs):
         assert ratio == pytest.approx(g, abs=0.01)
     bright = render_pair(rig, ff_gain=1.5)
     assert bright.ff.max() == 255  # saturates like a sensor
+
+
+@pytest.mark.parametrize("ev", [-1.0, -0.4, 0.7, 1.0])
+def test_camera_exposure_is_in_stops_of_light(ev):
+    """A camera ``ev`` stops brighter gathers 2**ev times the light: on sRGB grey levels that
+    is about 1.37x a stop, not 2x (2x would be 2.2 stops), saturating at 255."""
+    levels = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    out = CameraResponse(ev=ev).apply(levels, np.random.default_rng(0))
+    v = levels / 255.0  # IEC 61966-2-1's sRGB curves
+    light = np.minimum(2.0**ev * np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4), 1)
+    grey = 255 * np.where(light <= 0.0031308, 12.92 * light, 1.055 * light ** (1 / 2.4) - 0.055)
+    assert np.abs(out - grey).max() <= 0.5 + 1e-3
+    assert (out[light >= 1.0] == 255).all()
+    mid_grey = CameraResponse(ev=ev).apply(
+        np.full((1, 1, 3), 118, np.uint8), np.random.default_rng(0)
+    )
+    assert abs(int(mid_grey[0, 0, 0]) - 118 * 2 ** (ev / 2.2)) < 4
 
 
 # ---------------------------------------------------------------------------- renderer
