@@ -241,6 +241,11 @@ class Aligner:
 
         held_out = self.holdout(warp, df_pts, ff_pts, Hg, df_size, ff_size, df_valid, prior)
         held_out /= np.sqrt(np.abs(np.linalg.det(df_mesh.jacobians(df_pts))))
+        df_mesh = unfolded(df_mesh, ff_size, df_valid)
+        # The estimate covers the overlap the model will show: not the DF pixels that show
+        # something else than FF's scene (the robot's body at the fisheye's rim), which the
+        # model drops. No correspondence can be there, and no error of the warp means anything.
+        occluded = occluded_in_df(ff, df, df_mesh, df_valid)
         # The first correspondences are the feature matches, the rest dense flow.
         matched = len(ff_pts) - dense
         unsupported = unsupported_gaps(
@@ -249,7 +254,7 @@ class Aligner:
             prior,
             df_pts[:matched],
             ff_pts[:matched],
-            df_valid,
+            df_valid & ~occluded,
             ff_valid,
             reach=self.holdout_block / 2,
         )
@@ -264,9 +269,7 @@ class Aligner:
                 f"{holdout.get('unsupported_gap', 0.0):.1f} px from what the matches predict; "
                 "retry with a static, well-textured scene in the shared view"
             )
-        df_mesh = unfolded(df_mesh, ff_size, df_valid)
         ff_mesh, df_mesh = upright_layout(ff_mesh, df_mesh)
-        occluded = occluded_in_df(ff, df, df_mesh, df_valid)
         model = canvas_model(ff_mesh, df_mesh, ff_valid, df_valid & ~occluded)
         residual = check_residual(model, inl.ff, inl.df)
         dense_gap = canvas_gap(model, ff_pts, df_pts)

@@ -41,6 +41,11 @@ class Unsupported:
     gaps: np.ndarray
 
     @property
+    def area(self) -> float:
+        """The overlap's area in FF px^2: each sample stands for OVERLAP_STEP^2 DF px^2."""
+        return float(self.weights.sum()) * OVERLAP_STEP**2
+
+    @property
     def share(self) -> float:
         """The FF-area share of the overlap that is far from every feature correspondence."""
         total = float(self.weights.sum())
@@ -140,7 +145,8 @@ def holdout_summary(
     rms^2 = cv_rms^2 + sum w_p g_p^2 / sum w_p, the held-out error where the data are and,
     beyond, that plus the gap (interpolation and extrapolation error, independent), and p90
     is the w-weighted 90th percentile of sqrt(cv_p90^2 + g_p^2). ``unsupported_share``: the
-    share of w beyond the cross-validation's reach; ``unsupported_gap``: the RMS gap there."""
+    share of w beyond the cross-validation's reach; ``unsupported_gap``: the RMS gap there;
+    ``overlap_share``: the overlap's area, the one these figures cover, as a share of FF's."""
     known = np.isfinite(errors)
     e = errors[known]
     gross = e > GROSS_PX
@@ -153,6 +159,7 @@ def holdout_summary(
         out["rms"] = float(np.sqrt(rms**2 + u.mean_square()))
         out["p90"] = _weighted_percentile(np.sqrt(p90**2 + u.gaps**2), u.weights, 90.0)
         out["unsupported_share"] = u.share
+        out["overlap_share"] = u.area / float(ff_size[0] * ff_size[1])
         far = u.weights[u.far].sum()
         out["unsupported_gap"] = (
             float(np.sqrt((u.weights[u.far] * u.gaps[u.far] ** 2).sum() / far)) if far > 0 else 0.0

@@ -277,3 +277,17 @@ def test_the_model_says_where_it_is_unsure(carpark_model, carpark):
             # The median pixel: a match line drawn over a block changes only a few.
             tinted = np.median(np.abs(panel[block].astype(int) - ff[block]).max(axis=-1)) > 0
             assert tinted == ((r, c) in cells)
+
+
+@pytest.mark.parametrize("rig", ["room_a", "room_rot90", "room_wide_rot270"])
+def test_the_estimate_covers_the_overlap_the_model_shows(rig):
+    """The robot's body at the fisheye's rim is valid image but not FF's scene: the model
+    drops it from DF, and the error estimate must not count it either (no correspondence can
+    be there). Measured on the renderer's truth: the estimate's overlap is at most 2x the
+    part of FF that DF truly sees (it was 2.4-3.8x with the body counted), and no smaller."""
+    from stitching.scenes import RIGS, render_pair
+
+    pair = render_pair(RIGS[rig])
+    model = stitching.Aligner().align(pair.ff, pair.df)
+    truth = len(pair.truth_ff) / (pair.ff.shape[0] * pair.ff.shape[1])
+    assert 0.95 * truth < model.stats["holdout_px"]["overlap_share"] < 2.0 * truth
