@@ -366,8 +366,9 @@ def fit_lens_prior(
     its wrong matches (:meth:`LensPairPrior.outliers`) are then dropped and it is refined
     again. A flexible model that the overlap does not pin down extrapolates
     badly into the held-out squares, so the simpler model wins there. ``family`` (one of
-    FAMILIES) skips that choice. Returns None when the fit does not explain the data
-    (RMS > 8 px).
+    FAMILIES) skips that choice. Returns None when the fit does not explain the data: RMS
+    over 8 px on the correspondences it does not show to be wrong matches, or on all of them
+    when those are not most.
     """
     if len(df_pts) < 20:
         return None
@@ -385,14 +386,17 @@ def fit_lens_prior(
     if family != "division":
         p = _generic_start(p, family)
         p = _objective(df_pts, ff_pts, family, p, df_size, ff_size).refine(p, iterations)[0]
-    fitted = _accepted(p, _capped_rms(_residuals(p[None], df_pts, ff_pts, family)[0]), family)
-    if fitted is None:
-        return None
-    keep = ~fitted.outliers(df_pts, ff_pts)
-    if keep.sum() < 20 or keep.all():
-        return fitted
+    rough = LensPairPrior(p, _capped_rms(_residuals(p[None], df_pts, ff_pts, family)[0]), family)
+    keep = ~rough.outliers(df_pts, ff_pts)
+    # Whether the prior explains the data is judged without the matches it shows to be
+    # wrong: a few percent of them, 50 px off, would put the RMS of all over the limit.
+    # Unless it explains most of them (the breakdown point of its median scale), it is
+    # judged on them all.
+    if keep.all() or keep.sum() < max(20, len(keep) / 2):
+        return _accepted(p, rough.rms, family)
     trimmed = _objective(df_pts[keep], ff_pts[keep], family, p, df_size, ff_size, free)
-    return _accepted(*trimmed.refine(p, iterations // 2), family) or fitted
+    rms_kept = _capped_rms(_residuals(p[None], df_pts[keep], ff_pts[keep], family)[0])
+    return _accepted(*trimmed.refine(p, iterations // 2), family) or _accepted(p, rms_kept, family)
 
 
 def _residuals(params, df_pts, ff_pts, family) -> np.ndarray:

@@ -67,3 +67,33 @@ def test_prior_warm_start_keeps_the_family_and_outliers_are_flagged():
     wrong[cluster] += [15.0, -10.0]
     flagged = prior.outliers(df, wrong)
     assert flagged[cluster].mean() > 0.8 and flagged[~cluster].mean() < 0.05
+
+
+def test_a_few_wrong_matches_do_not_sink_the_prior():
+    """Matches from several frame pairs of a static scene repeat their wrong ones: 6 % of
+    them 60-200 px off put the RMS over all at 15 px, over the 8 px a prior must explain.
+    Judged on the matches it does not show to be wrong, the prior is found, as without them
+    (before, the rotation-only start was refused and the warp went on without a prior)."""
+    from stitching.lens_prior import F_D, ROT, _project
+
+    rng = np.random.default_rng(5)
+    df = rng.uniform([120, 60], [520, 200], (600, 2))
+    truth = np.zeros(22)
+    truth[[F_D, 1, 2, 13, 14, 15, 16]] = 140.0, 320.0, 240.0, 300.0, 1.0, 320.0, 240.0
+    truth[ROT] = np.radians([-40.0, 0.0, 0.0])
+    ff = _project(truth[None], df, "division")[0]
+    keep = np.isfinite(ff).all(axis=1)
+    df, ff = df[keep], ff[keep] + rng.normal(0, 0.5, (keep.sum(), 2))
+    wrong = rng.random(len(df)) < 0.06
+    angle = rng.uniform(0, 2 * np.pi, wrong.sum())
+    ff[wrong] += rng.uniform(60, 200, wrong.sum())[:, None] * np.stack(
+        [np.cos(angle), np.sin(angle)], axis=1
+    )
+    everything = np.linalg.norm(ff - _project(truth[None], df, "division")[0], axis=1)
+    assert np.sqrt(np.mean(np.minimum(everything, 50.0) ** 2)) > 8.0
+    prior = fit_lens_prior(df, ff, (640, 480), (640, 480), family="division")
+    assert prior is not None and prior.rms < 1.5
+    error = np.linalg.norm(
+        prior.map(df[~wrong]) - _project(truth[None], df[~wrong], "division")[0], axis=1
+    )
+    assert np.sqrt(np.mean(error**2)) < 0.5
