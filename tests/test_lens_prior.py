@@ -42,20 +42,31 @@ def test_prior_extrapolates_along_lenses_it_does_not_assume(rig_name, family):
     assert np.sqrt(np.nanmean(error**2)) < 1.0
 
 
-def test_prior_warm_start_keeps_the_family_and_outliers_are_flagged():
-    """A refit from a previous prior stays in its family and does not move on the same data;
-    a cluster of wrong matches is flagged by :meth:`LensPairPrior.outliers`."""
-    rng = np.random.default_rng(3)
-    df = rng.uniform([120, 60], [520, 200], (400, 2))
-    # An equidistant fisheye looking down, 40 degrees of tilt between the two cameras.
-    from stitching.lens_prior import F_D, ROT, _project, _rotation_only
+def _tilted_fisheye(rng, n: int, noise: float):
+    """Correspondences of an equidistant fisheye looking down, 40 degrees of tilt between
+    the two cameras (the prior's "division" family): (df, ff with Gaussian ``noise`` px, the
+    parameters, and their noise-free DF -> FF map), for n DF points where FF sees them."""
+    from stitching.lens_prior import F_D, ROT, _project
 
+    df = rng.uniform([120, 60], [520, 200], (n, 2))
     truth = np.zeros(22)
     truth[[F_D, 1, 2, 13, 14, 15, 16]] = 140.0, 320.0, 240.0, 300.0, 1.0, 320.0, 240.0
     truth[ROT] = np.radians([-40.0, 0.0, 0.0])
-    ff = _project(truth[None], df, "division")[0]
+
+    def project(points):
+        return _project(truth[None], points, "division")[0]
+
+    ff = project(df)
     keep = np.isfinite(ff).all(axis=1)
-    df, ff = df[keep], ff[keep] + rng.normal(0, 0.2, (keep.sum(), 2))
+    return df[keep], ff[keep] + rng.normal(0, noise, (keep.sum(), 2)), truth, project
+
+
+def test_prior_warm_start_keeps_the_family_and_outliers_are_flagged():
+    """A refit from a previous prior stays in its family and does not move on the same data;
+    a cluster of wrong matches is flagged by :meth:`LensPairPrior.outliers`."""
+    from stitching.lens_prior import ROT, _rotation_only
+
+    df, ff, truth, _ = _tilted_fisheye(np.random.default_rng(3), 400, 0.2)
     assert np.abs(_rotation_only(df, ff, (640, 480), (640, 480))[ROT] - truth[ROT]).max() < 0.01
     prior = fit_lens_prior(df, ff, (640, 480), (640, 480))
     assert prior is not None and prior.family in FAMILIES and prior.rms < 0.5
@@ -74,26 +85,16 @@ def test_a_few_wrong_matches_do_not_sink_the_prior():
     them 60-200 px off put the RMS over all at 15 px, over the 8 px a prior must explain.
     Judged on the matches it does not show to be wrong, the prior is found, as without them
     (before, the rotation-only start was refused and the warp went on without a prior)."""
-    from stitching.lens_prior import F_D, ROT, _project
-
     rng = np.random.default_rng(5)
-    df = rng.uniform([120, 60], [520, 200], (600, 2))
-    truth = np.zeros(22)
-    truth[[F_D, 1, 2, 13, 14, 15, 16]] = 140.0, 320.0, 240.0, 300.0, 1.0, 320.0, 240.0
-    truth[ROT] = np.radians([-40.0, 0.0, 0.0])
-    ff = _project(truth[None], df, "division")[0]
-    keep = np.isfinite(ff).all(axis=1)
-    df, ff = df[keep], ff[keep] + rng.normal(0, 0.5, (keep.sum(), 2))
+    df, ff, _, project = _tilted_fisheye(rng, 600, 0.5)
     wrong = rng.random(len(df)) < 0.06
     angle = rng.uniform(0, 2 * np.pi, wrong.sum())
     ff[wrong] += rng.uniform(60, 200, wrong.sum())[:, None] * np.stack(
         [np.cos(angle), np.sin(angle)], axis=1
     )
-    everything = np.linalg.norm(ff - _project(truth[None], df, "division")[0], axis=1)
+    everything = np.linalg.norm(ff - project(df), axis=1)
     assert np.sqrt(np.mean(np.minimum(everything, 50.0) ** 2)) > 8.0
     prior = fit_lens_prior(df, ff, (640, 480), (640, 480), family="division")
     assert prior is not None and prior.rms < 1.5
-    error = np.linalg.norm(
-        prior.map(df[~wrong]) - _project(truth[None], df[~wrong], "division")[0], axis=1
-    )
+    error = np.linalg.norm(prior.map(df[~wrong]) - project(df[~wrong]), axis=1)
     assert np.sqrt(np.mean(error**2)) < 0.5
