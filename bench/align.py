@@ -134,6 +134,20 @@ def references(rig_name: str, pair, aligner: Aligner) -> list[Row]:
     return rows
 
 
+def through_cameras(clean, seed: int):
+    """The rendered ``clean`` pair as two cameras of seed ``seed`` deliver it: FF at its own
+    exposure, DF within +-1 EV of it, each with its white balance, noise and JPEG
+    (:func:`stitching.scenes.camera.random_response`)."""
+    from stitching.scenes.camera import random_response
+
+    rng = np.random.default_rng(seed)
+    return replace(
+        clean,
+        ff=random_response(rng, max_ev=0.0).apply(clean.ff, rng),
+        df=random_response(rng).apply(clean.df, rng),
+    )
+
+
 def run(
     rig_names: list[str] | None = None,
     seeds: int = 5,
@@ -143,18 +157,12 @@ def run(
     """Rows of every rig x seed for telestitch (and, on seed 0, the paper's integration and
     the references)."""
     from stitching.scenes import RIGS, Renderer, render_pair
-    from stitching.scenes.camera import random_response
 
     rows: list[Row] = []
     for name in rig_names or list(RIGS):
         clean = render_pair(RIGS[name], renderer=Renderer(RIGS[name]))
         for seed in range(seeds):
-            rng = np.random.default_rng(seed)
-            pair = replace(
-                clean,
-                ff=random_response(rng, max_ev=0.0).apply(clean.ff, rng),
-                df=random_response(rng).apply(clean.df, rng),
-            )
+            pair = through_cameras(clean, seed)
             methods = [("telestitch", Aligner())]
             if paper and seed == 0:
                 methods.append(

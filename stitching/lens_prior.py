@@ -394,9 +394,11 @@ def fit_lens_prior(
     # judged on them all.
     if keep.all() or keep.sum() < max(20, len(keep) / 2):
         return _accepted(p, rough.rms, family)
-    trimmed = _objective(df_pts[keep], ff_pts[keep], family, p, df_size, ff_size, free)
-    rms_kept = _capped_rms(_residuals(p[None], df_pts[keep], ff_pts[keep], family)[0])
-    return _accepted(*trimmed.refine(p, iterations // 2), family) or _accepted(p, rms_kept, family)
+    df_kept, ff_kept = df_pts[keep], ff_pts[keep]
+    trimmed = _objective(df_kept, ff_kept, family, p, df_size, ff_size, free)
+    return _accepted(*trimmed.refine(p, iterations // 2), family) or _accepted(
+        p, _capped_rms(_residuals(p[None], df_kept, ff_kept, family)[0]), family
+    )
 
 
 def _residuals(params, df_pts, ff_pts, family) -> np.ndarray:

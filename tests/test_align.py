@@ -291,17 +291,12 @@ def test_the_estimate_covers_the_overlap_the_model_shows(rig, seed, monkeypatch)
     part of FF that DF truly sees (it was 2.4-2.6x with the body counted), and no smaller.
     The views go through bench align's camera responses (its seeds 1 and 3 align under both
     OpenCV lines); the held-out limit is lifted: the overlap is measured, whatever the error."""
-    from dataclasses import replace
-
+    from bench.align import through_cameras
     from stitching.scenes import RIGS, render_pair
-    from stitching.scenes.camera import random_response
 
     # stitching.align is also the name of the function the package exports: the module.
     monkeypatch.setattr(sys.modules["stitching.align"], "MAX_HOLDOUT", float("inf"))
-    clean = render_pair(RIGS[rig])
-    rng = np.random.default_rng(seed)
-    ff = random_response(rng, max_ev=0.0).apply(clean.ff, rng)
-    pair = replace(clean, ff=ff, df=random_response(rng).apply(clean.df, rng))
+    pair = through_cameras(render_pair(RIGS[rig]), seed)
     model = stitching.Aligner().align(pair.ff, pair.df)
     truth = len(pair.truth_ff) / (pair.ff.shape[0] * pair.ff.shape[1])
     assert 0.95 * truth < model.stats["holdout_px"]["overlap_share"] < 2.0 * truth
